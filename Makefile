@@ -1,0 +1,50 @@
+# qrainbow-jax: every target creates the virtual environment first if it is missing.
+# Python 3.12 is preferred (jax >= 0.11 there); plain python3 (>= 3.11) is the fallback.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
+
+# A python3.12 that runs (a pyenv shim may exist without the version being active), else python3.
+BASE_PYTHON ?= $(shell \
+	if python3.12 -c 'import sys' >/dev/null 2>&1; then echo python3.12; \
+	elif command -v pyenv >/dev/null 2>&1 && v=$$(pyenv versions --bare 2>/dev/null | grep -m1 '^3\.12') \
+	     && [ -x "$$(pyenv root)/versions/$$v/bin/python3.12" ]; then echo "$$(pyenv root)/versions/$$v/bin/python3.12"; \
+	else echo python3; fi)
+
+.PHONY: venv test test-slow test-all lint format bench train check-dynamics clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(BASE_PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q -m ''
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+format: $(STAMP)
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
+
+bench: $(STAMP)
+	$(PY) -m benchmarks.env_bench
+
+train: $(STAMP)
+	$(PY) -m experiments.evaluate_scripted --scenario 4L-SmallEmpty --episodes 20
+
+clean:
+	rm -rf $(VENV) .cache .pytest_cache .ruff_cache *.egg-info

@@ -1,0 +1,1 @@
+"""qrainbow_jax."""

@@ -1,0 +1,218 @@
+"""Agent networks (algo-spec §2.1) and the mixer's state encoder. Task-agnostic (no grid world).
+
+Public API (shapes: ``...`` = any leading batch axes; K = n_quantiles when set)
+-----------------------------------------------------------------------------
+``QMapNet(n_action_channels=1, width=32, block=4, dueling=True, noisy=False, sigma0=0.5,
+          n_quantiles=None)``
+    ``__call__(obs: f32[..., S, S, C], deterministic=True) -> (q, features)``
+    q f32[..., A] (or f32[..., A, K]) with A = n_action_channels·S·S, row-major
+    a = c·S·S + i·S + j; features f32[..., width] (pooled trunk, the Qatten keys).
+    S must be divisible by ``block`` = 4 (24 by default; 48 works).
+``MLPAgent(n_actions, hidden_dim=64, dueling=True, noisy=False, sigma0=0.5, n_quantiles=None)``
+    ``__call__(x: f32[..., I], deterministic=True) -> (q f32[..., A(, K)], features f32[..., 64])``
+``GRUAgent(n_actions, hidden_dim=64, ...same options...)``   (``recurrent = True``)
+    ``__call__(hidden: f32[..., 64], x: f32[..., I], reset: bool[...] | None = None,
+               deterministic=True) -> (new_hidden, (q, features))``
+    ``reset`` zeroes the incoming hidden state first (pre-step episode-start flag).
+    ``initial_hidden(batch_shape) -> f32[*batch_shape, 64]`` (zeros).
+``unroll_gru(module, params, hidden, xs: f32[T, ..., I], resets: bool[T, ...], *,
+             deterministic=True, noise_key=None) -> (hidden_T, (q f32[T, ..., A(, K)],
+             features f32[T, ..., 64]))``: lax.scan over the leading time axis; one noise draw
+    (``noise_key``) shared by all steps.
+``agent_inputs(obs f32[..., O], agent_id i32[...], n_agents, last_action i32[...] | None = None,
+               n_actions=None) -> f32[..., O + n_agents (+ n_actions)]``: PyMARL input builder.
+``StateEncoder(kind="map"|"vector", embed_dim=64, width=32, block=4)``
+    map: f32[..., H, W, C] -> f32[..., embed_dim] (4×4 patch conv stride 4 → ReLU → 3×3 conv
+    stride 2 → ReLU → flatten → Dense → ReLU; any H, W ≥ 8);
+    vector: f32[..., D] -> f32[..., D] (pass-through, embed_dim=None) or MLP -> f32[..., embed_dim].
+
+Noise (``noisy=True``): only the V/A head layers are noisy; ``deterministic=False`` draws noise
+from the flax rng stream 'noise' (``apply(..., rngs={'noise': key})``), once per apply call.
+
+Sizing of ``QMapNet`` (for training on 2 CPU cores): XLA's CPU convolutions are slow at full
+resolution with few channels (one 3×3 conv 5→16 at 24×24 costs about twice the whole network
+below, and a bilinear ``jax.image.resize`` alone costs ~4 ms for 128 maps), so all work happens
+on a 4× coarser grid and the full-resolution map is produced by a pixel-shuffle head:
+    patch embed: 4×4 conv, stride 4, C → 2·32 (half trunk input, half decoder skip)
+    trunk: ReLU → 3×3 conv 32→32 → ReLU → 3×3 conv 32→32 → ReLU   (S/4 × S/4, receptive field
+           20×20 px); features = global average pool (32)
+    decoder: ReLU(Dense 32→32 (trunk) + skip) → A = 1×1 (noisy) conv 32 → 16·C_a·K, rearranged
+           depth-to-space to C_a × S × S (sub-pixel convolution, as in ESPCN)
+    dueling V: MLP 32 → 32 → K on the pooled features.
+26 881 parameters (C = 5 input channels, C_a = 2), ~0.9 M multiply-adds per 24×24 map (the
+spec's reference ResNet-18 FCN on 96×96 maps: ~300× more). Timing: ``pytest -m slow -s
+tests/test_networks.py -k timing`` (batch 32 × 4 agents × 24×24×5, jit, 2 shared CPU cores):
+best of 5 × 20 calls: forward 4.3 ms, forward+backward 14.6 ms at load ≈ 3 (other jobs running);
+8.9 ms / 29.6 ms at load ≈ 14.
+"""
+
+from collections.abc import Sequence
+from typing import ClassVar
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from qrainbow_jax.heads import MapQHead, VectorQHead
+from qrainbow_jax.noisy import NOISE_RNG
+
+
+class QMapNet(nn.Module):
+    """Fully convolutional per-robot-type Q-map network (see module docstring)."""
+
+    n_action_channels: int = 1
+    width: int = 32
+    block: int = 4
+    dueling: bool = True
+    noisy: bool = False
+    sigma0: float = 0.5
+    n_quantiles: int | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, deterministic: bool = True):
+        """obs: f32[..., S, S, C] -> (q f32[..., C_a·S·S(, K)], features f32[..., width])."""
+        s1, s2, bl, w = obs.shape[-3], obs.shape[-2], self.block, self.width
+        if s1 % bl or s2 % bl:
+            raise ValueError(f"QMapNet needs map sides divisible by {bl}, got {(s1, s2)}")
+        patches = nn.Conv(2 * w, (bl, bl), strides=bl, padding="VALID", name="patch")(obs)
+        x, skip = patches[..., :w], patches[..., w:]  # [..., S/bl, S/bl, w] each
+        x = nn.relu(x)
+        x = nn.relu(nn.Conv(w, (3, 3), name="conv1")(x))
+        x = nn.relu(nn.Conv(w, (3, 3), name="conv2")(x))
+        features = jnp.mean(x, axis=(-3, -2))
+        u = nn.relu(nn.Dense(w, name="decode")(x) + skip)
+        head = MapQHead(
+            self.n_action_channels,
+            self.dueling,
+            self.noisy,
+            self.sigma0,
+            self.n_quantiles,
+            block=bl,
+            name="head",
+        )
+        return head(u, features, deterministic), features
+
+
+def _vector_head(module) -> VectorQHead:
+    """The V/A head shared by MLPAgent and GRUAgent."""
+    return VectorQHead(
+        module.n_actions,
+        module.dueling,
+        module.noisy,
+        module.sigma0,
+        module.n_quantiles,
+        name="head",
+    )
+
+
+class MLPAgent(nn.Module):
+    """Feed-forward vector agent: Dense 64 → ReLU → Dense 64 → ReLU → (dueling) head."""
+
+    n_actions: int
+    hidden_dim: int = 64
+    dueling: bool = True
+    noisy: bool = False
+    sigma0: float = 0.5
+    n_quantiles: int | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool = True):
+        """x: f32[..., I] -> (q f32[..., A(, K)], features f32[..., hidden_dim])."""
+        h = nn.relu(nn.Dense(self.hidden_dim, name="fc1")(x))
+        h = nn.relu(nn.Dense(self.hidden_dim, name="fc2")(h))
+        return _vector_head(self)(h, deterministic), h
+
+
+class GRUAgent(nn.Module):
+    """PyMARL RNN agent: Dense 64 → ReLU → GRUCell 64 → (dueling) head."""
+
+    n_actions: int
+    hidden_dim: int = 64
+    dueling: bool = True
+    noisy: bool = False
+    sigma0: float = 0.5
+    n_quantiles: int | None = None
+    recurrent: ClassVar[bool] = True
+
+    @nn.compact
+    def __call__(
+        self,
+        hidden: jax.Array,
+        x: jax.Array,
+        reset: jax.Array | None = None,
+        deterministic: bool = True,
+    ):
+        """hidden f32[..., H], x f32[..., I], reset bool[...] -> (hidden', (q, features))."""
+        if reset is not None:
+            hidden = jnp.where(reset[..., None], jnp.zeros_like(hidden), hidden)
+        e = nn.relu(nn.Dense(self.hidden_dim, name="fc1")(x))
+        hidden, h = nn.GRUCell(self.hidden_dim, name="gru")(hidden, e)
+        return hidden, (_vector_head(self)(h, deterministic), h)
+
+    def initial_hidden(self, batch_shape: Sequence[int] = ()) -> jax.Array:
+        """Zero hidden state f32[*batch_shape, hidden_dim]."""
+        return jnp.zeros((*batch_shape, self.hidden_dim), jnp.float32)
+
+
+def unroll_gru(
+    module: GRUAgent,
+    params,
+    hidden: jax.Array,
+    xs: jax.Array,
+    resets: jax.Array,
+    *,
+    deterministic: bool = True,
+    noise_key: jax.Array | None = None,
+):
+    """Run ``module`` over time with lax.scan (see module docstring for shapes)."""
+    rngs = None if deterministic else {NOISE_RNG: noise_key}
+
+    def step(h, inp):
+        x, r = inp
+        return module.apply(params, h, x, r, deterministic, rngs=rngs)
+
+    return jax.lax.scan(step, hidden, (xs, resets))
+
+
+def agent_inputs(
+    obs: jax.Array,
+    agent_id: jax.Array,
+    n_agents: int,
+    last_action: jax.Array | None = None,
+    n_actions: int | None = None,
+) -> jax.Array:
+    """[obs, one_hot(agent_id), one_hot(last_action)] (PyMARL ``obs_agent_id``/``obs_last_action``).
+
+    obs f32[..., O], agent_id i32[...], last_action i32[...] (any negative id = none yet, all
+    zeros) -> f32[..., O + n_agents (+ n_actions)].
+    """
+    parts = [obs, jax.nn.one_hot(agent_id, n_agents, dtype=obs.dtype)]
+    if last_action is not None:
+        if n_actions is None:
+            raise ValueError("agent_inputs: n_actions is required with last_action")
+        parts.append(jax.nn.one_hot(last_action, n_actions, dtype=obs.dtype))
+    return jnp.concatenate(parts, axis=-1)
+
+
+class StateEncoder(nn.Module):
+    """Global-state embedding e_s(s) for the mixer (see module docstring)."""
+
+    kind: str = "map"
+    embed_dim: int | None = 64
+    width: int = 32
+    block: int = 4
+
+    @nn.compact
+    def __call__(self, state: jax.Array) -> jax.Array:
+        """map f32[..., H, W, C] | vector f32[..., D] -> f32[..., E]."""
+        if self.kind == "vector":
+            if self.embed_dim is None:
+                return state
+            return nn.relu(nn.Dense(self.embed_dim, name="fc")(state))
+        if self.kind != "map":
+            raise ValueError(f"StateEncoder.kind must be 'map' or 'vector', got {self.kind!r}")
+        bl = self.block
+        x = nn.Conv(self.width, (bl, bl), strides=bl, padding="VALID", name="patch")(state)
+        x = nn.relu(nn.Conv(self.width, (3, 3), strides=2, name="conv")(nn.relu(x)))
+        x = x.reshape(*state.shape[:-3], -1)
+        return nn.relu(nn.Dense(self.embed_dim or 64, name="fc")(x))

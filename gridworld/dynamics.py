@@ -1,0 +1,284 @@
+"""Macro-action planning and the primitive step (pure jnp functions of one env).
+
+A macro-action is planned once, when its robot decides: the path to the target is traced on the
+precomputed all-pairs table and stored in the state. Each primitive step then advances every
+active robot by at most one cell, with an exact sim-step budget (see gridworld/README.md).
+Shapes: N robots, M cubes, L path slots, n = H*W cells.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gridworld import constants as C
+from gridworld.types import EnvParams, EnvStatic, State
+
+DELTAS = jnp.asarray(C.HEADING_DELTAS)  # i32[8, 2]
+STEP_COST = jnp.asarray(C.HEADING_STEP_COST)  # i32[8]
+ANGLE_STEPS = jnp.asarray(C.ANGLE_STEPS)  # i32[8, 8]
+TURN_COST = jnp.asarray(C.TURN_COST)  # f32[8, 8]
+_LUT = np.zeros(9, dtype=np.int32)
+for _h, (_dr, _dc) in enumerate(C.HEADING_DELTAS):
+    _LUT[(_dr + 1) * 3 + (_dc + 1)] = _h
+DIR_LUT = jnp.asarray(_LUT)  # i32[9] heading of a unit move, by (dr + 1) * 3 + (dc + 1)
+
+
+def flat(st: EnvStatic, rc: jax.Array) -> jax.Array:
+    """i32[...] flat index of (clipped) cells i32[..., 2]."""
+    r = jnp.clip(rc[..., 0], 0, st.rows - 1)
+    c = jnp.clip(rc[..., 1], 0, st.cols - 1)
+    return r * st.cols + c
+
+
+def in_room(st: EnvStatic, rc: jax.Array) -> jax.Array:
+    """bool[...] cell inside the room grid."""
+    return (rc[..., 0] >= 0) & (rc[..., 0] < st.rows) & (rc[..., 1] >= 0) & (rc[..., 1] < st.cols)
+
+
+def blocked_cell(st: EnvStatic, params: EnvParams, variant: jax.Array, rc: jax.Array) -> jax.Array:
+    """bool[...] obstacle or outside the room."""
+    return ~in_room(st, rc) | params.obstacle[variant, flat(st, rc)]
+
+
+def free_cube_at(state: State, rc: jax.Array) -> jax.Array:
+    """bool[..., M] which free cubes sit on cells rc i32[..., 2]."""
+    same = jnp.all(state.cube_pos == rc[..., None, :], axis=-1)
+    return same & (state.cube_status == C.CUBE_FREE)
+
+
+def heading_towards(src: jax.Array, dst: jax.Array, fallback: jax.Array) -> jax.Array:
+    """i32[...] heading (0..7) closest to the direction src -> dst; fallback when equal."""
+    d = (dst - src).astype(jnp.float32)
+    ang = jnp.arctan2(-d[..., 0], d[..., 1])
+    h = jnp.round(ang / (jnp.pi / 4)).astype(jnp.int32) % 8
+    return jnp.where(jnp.all(dst == src, axis=-1), fallback, h)
+
+
+def step_delta(st: EnvStatic, k: jax.Array, head: jax.Array) -> jax.Array:
+    """i32[..., 2] offset of k cells along heading."""
+    return k[..., None] * DELTAS[head]
+
+
+def _trace(
+    st: EnvStatic, row: jax.Array, start: jax.Array, head: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Walk down the distance field ``row`` (i32[n], target at 0) from ``start`` i32[2].
+
+    Among the neighbours that stay on a shortest path the one closest in angle to the current
+    heading is taken, so open-space paths are straight-then-diagonal with a single turn.
+    Returns path i32[L, 2], cumulative cost i32[L], and the index of the last cell.
+    """
+    n_slots = st.path_slots
+    path0 = jnp.zeros((n_slots, 2), jnp.int32).at[0].set(start)
+    cost0 = jnp.zeros((n_slots,), jnp.int32)
+
+    def body(k, carry):
+        cur, h, done, length, path, cost = carry
+        nb = cur[None, :] + DELTAS
+        d_nb = jnp.where(in_room(st, nb), row[flat(st, nb)], C.UNREACHABLE)
+        d_cur = row[flat(st, cur)]
+        opt = (d_nb + STEP_COST == d_cur) & (d_cur < C.UNREACHABLE)
+        best = jnp.argmin(jnp.where(opt, ANGLE_STEPS[h], 99))
+        ok = opt[best] & ~done
+        cur = jnp.where(ok, nb[best], cur)
+        path = path.at[k + 1].set(cur)
+        cost = cost.at[k + 1].set(cost[k] + jnp.where(ok, STEP_COST[best], 0))
+        return cur, jnp.where(ok, best, h), done | ~ok, length + ok, path, cost
+
+    init = (start, head, jnp.array(False), jnp.int32(0), path0, cost0)
+    _, _, _, length, path, cost = jax.lax.fori_loop(0, n_slots - 1, body, init)
+    return path, cost, length
+
+
+def _stop_index(st: EnvStatic, path: jax.Array, length: jax.Array, target: jax.Array):
+    """i32[N]: first path index within the stand-off distance of the target (else the end)."""
+    d2 = jnp.sum((path - target[:, None, :]) ** 2, axis=-1).astype(jnp.float32)
+    idx = jnp.arange(st.path_slots)[None, :]
+    near = (d2 <= jnp.asarray(st.standoff2)[:, None]) & (idx <= length[:, None])
+    return jnp.where(near.any(axis=1), jnp.argmax(near, axis=1), length).astype(jnp.int32)
+
+
+def pick_cells(st: EnvStatic, pos: jax.Array, head: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Cells hit by the pick-up ray, i32[N, 2, 2], and which slots exist, bool[N, 2]."""
+    k = jnp.asarray(st.pick_k)[jnp.arange(st.n_robots), head]  # [N, 2]
+    cells = pos[:, None, :] + k[..., None] * DELTAS[head][:, None, :]
+    return cells, k >= 0
+
+
+def pickable(st: EnvStatic, state: State, pos: jax.Array, head: jax.Array):
+    """(has bool[N], cube i32[N]): first free cube hit by the pick-up ray from pose (pos, head)."""
+    cells, ok = pick_cells(st, pos, head)
+    match = free_cube_at(state, cells) & ok[..., None]  # [N, 2, M]
+    first = jnp.argmax(match.any(axis=-1), axis=-1)  # nearer slot first
+    hit = jnp.take_along_axis(match, first[:, None, None], axis=1)[:, 0]  # [N, M]
+    return hit.any(axis=-1), jnp.argmax(hit, axis=-1).astype(jnp.int32)
+
+
+def plan(
+    st: EnvStatic, params: EnvParams, state: State, actions: jax.Array, key: jax.Array
+) -> State:
+    """Start the macro-actions of the deciding robots (``state.decide``) from flat actions."""
+    s, n = st.map_size, st.n_robots
+    dec = state.decide
+    chan = jnp.asarray([C.N_ACTION_CHANNELS[t] for t in st.robot_types], jnp.int32)
+    a = jnp.clip(actions.astype(jnp.int32), 0, 2 * s * s - 1)
+    ch = jnp.minimum(a // (s * s), chan - 1)
+    i, j = (a % (s * s)) // s, a % s
+    offset = params.crop[state.head, i, j]
+    target = jnp.clip(state.pos + offset, 0, jnp.array([st.rows - 1, st.cols - 1]))
+    cls = jnp.asarray(st.cls)
+    goal = params.nearest[cls, state.variant, flat(st, target)]
+    rows = params.dist[cls, state.variant, goal].astype(jnp.int32)  # [N, n]
+    path, cost, length = jax.vmap(lambda r, p, h: _trace(st, r, p, h))(rows, state.pos, state.head)
+    stop = _stop_index(st, path, length, target)
+    stop_cell = jnp.take_along_axis(path, stop[:, None, None], axis=1)[:, 0]
+    last_head = heading_towards(state.pos, stop_cell, state.head)
+    face = heading_towards(stop_cell, target, last_head)
+    has, _ = pickable(st, state, stop_cell, face)
+    draw = jax.random.normal(key, (n, 2)) * jnp.array([C.THROW_BACK_STD, C.THROW_LATERAL_STD])
+    draw = draw + jnp.array([C.THROW_BACK_MEAN, 0.0])
+
+    def pick(new, old):
+        m = dec.reshape(dec.shape + (1,) * (new.ndim - 1))
+        return jnp.where(m, new, old)
+
+    zeros = jnp.zeros((n,), jnp.float32)
+    return state.replace(
+        path=pick(path, state.path),
+        path_cost=pick(cost, state.path_cost),
+        path_len=pick(length, state.path_len),
+        path_idx=pick(jnp.zeros((n,), jnp.int32), state.path_idx),
+        path_stop=pick(stop, state.path_stop),
+        target=pick(target, state.target),
+        channel=pick(ch, state.channel),
+        armed=pick(has, state.armed),
+        active=state.active | dec,
+        budget=pick(jnp.clip(state.budget, 0.0, st.sim_per_primitive), state.budget),
+        macro_sim=pick(zeros, state.macro_sim),
+        macro_elapsed=pick(zeros, state.macro_elapsed),
+        hit_robot=state.hit_robot & ~dec,
+        hit_obstacle=state.hit_obstacle & ~dec,
+        reward_acc=pick(zeros, state.reward_acc),
+        throw_draw=pick(draw.astype(jnp.float32), state.throw_draw),
+        decide=jnp.zeros_like(dec),
+        decisions=state.decisions + dec.sum(dtype=jnp.int32),
+        inactivity=state.inactivity + dec.sum(dtype=jnp.int32),
+    )
+
+
+def _body_hits_obstacle(st, params, state, pos, head):
+    """bool[N]: a body cell ahead of the origin (or the carried cube) is an obstacle."""
+    r = jnp.arange(st.n_robots)
+    front = jnp.asarray(st.front_k)[r, head]
+    kmax = int(np.max(st.front_k))
+    ks = jnp.arange(1, kmax + 1)
+    cells = pos[:, None, :] + ks[None, :, None] * DELTAS[head][:, None, :]  # [N, K, 2]
+    hit = blocked_cell(st, params, state.variant, cells) & (ks[None, :] <= front[:, None])
+    carry = pos + step_delta(st, jnp.asarray(st.carry_k)[r, head], head)
+    carry_hit = blocked_cell(st, params, state.variant, carry) & (state.carrying >= 0)
+    return hit.any(axis=1) | carry_hit
+
+
+def leading_cell(st: EnvStatic, state: State, pos: jax.Array, head: jax.Array) -> jax.Array:
+    """i32[N, 2] frontmost body cell: the carried cube's cell, else the front cell."""
+    r = jnp.arange(st.n_robots)
+    front = pos + step_delta(st, jnp.asarray(st.front_k)[r, head], head)
+    carry = pos + step_delta(st, jnp.asarray(st.carry_k)[r, head], head)
+    return jnp.where((state.carrying >= 0)[:, None], carry, front)
+
+
+def push_run(st, params, state, lead, head):
+    """(run i32[N], ok bool[N]): free cubes in a row from ``lead`` along heading (0..3), and
+    whether they can all move one cell (a 4th cube, an obstacle or the wall blocks)."""
+    ks = jnp.arange(4)
+    cells = lead[:, None, :] + ks[None, :, None] * DELTAS[head][:, None, :]  # [N, 4, 2]
+    occ = free_cube_at(state, cells).any(axis=-1)  # [N, 4]
+    run = jnp.cumprod(occ.astype(jnp.int32), axis=1).sum(axis=1)  # 0..4
+    beyond = lead + step_delta(st, jnp.minimum(run, 3), head)
+    ok = (run == 0) | ((run < 4) & ~blocked_cell(st, params, state.variant, beyond))
+    return run, ok
+
+
+def _robot_conflicts(st: EnvStatic, pos: jax.Array, new: jax.Array, mv: jax.Array):
+    """(mv bool[N], hit bool[N]): movers whose move brings them within the collision distance
+    of another robot's (resolved) position stay put; repeated until stable."""
+    n = st.n_robots
+    eye = jnp.eye(n, dtype=bool)
+    hit = jnp.zeros((n,), bool)
+    for _ in range(n):
+        cand = jnp.where(mv[:, None], new, pos)
+        d2 = jnp.sum((cand[:, None] - cand[None]) ** 2, axis=-1)
+        d2_old = jnp.sum((pos[:, None] - cand[None]) ** 2, axis=-1)
+        close = (d2 < st.collide2) & (d2 < d2_old) & ~eye
+        h = mv & close.any(axis=1)
+        hit, mv = hit | h, mv & ~h
+    return mv, hit
+
+
+def move_robots(st: EnvStatic, params: EnvParams, state: State):
+    """Turn and move every active robot by at most one cell along its stored path.
+
+    Returns (state, moved bool[N], hit_robot bool[N], hit_obstacle bool[N], blocked bool[N]).
+    """
+    n, q = st.n_robots, st.sim_per_primitive
+    r = jnp.arange(n)
+    act = state.active
+    budget = state.budget + jnp.where(act, q, 0.0)
+    moving = act & (state.path_idx < state.path_stop)
+    nxt = state.path[r, jnp.minimum(state.path_idx + 1, st.path_slots - 1)]
+    d = jnp.clip(nxt - state.pos, -1, 1)
+    want = DIR_LUT[(d[:, 0] + 1) * 3 + d[:, 1] + 1]
+    tc = TURN_COST[state.head, want]
+    turn = moving & (want != state.head) & (budget >= tc)
+    head = jnp.where(turn, want, state.head)
+    budget = budget - jnp.where(turn, tc, 0.0)
+    mc = (C.SIM_STEPS_PER_METRE / st.cells_per_metre) * jnp.asarray(C.HEADING_LENGTH, jnp.float32)[
+        want
+    ]
+    try_move = moving & (head == want) & (budget >= mc)
+    new = jnp.where(try_move[:, None], nxt, state.pos)
+    hit_obs = try_move & _body_hits_obstacle(st, params, state, new, head)
+    lead = leading_cell(st, state, new, head)
+    _, push_ok = push_run(st, params, state, lead, head)
+    blocked = try_move & ~hit_obs & ~push_ok
+    mv, hit_rob = _robot_conflicts(st, state.pos, new, try_move & ~hit_obs & ~blocked)
+    pos = jnp.where(mv[:, None], new, state.pos)
+    work = jnp.where(turn, tc, 0.0) + jnp.where(mv, mc, 0.0)
+    state = state.replace(
+        pos=pos,
+        head=head,
+        path_idx=state.path_idx + mv.astype(jnp.int32),
+        budget=jnp.minimum(budget - jnp.where(mv, mc, 0.0), 2 * q + 200.0),
+        macro_sim=state.macro_sim + work,
+        macro_elapsed=state.macro_elapsed + jnp.where(act, q, 0.0),
+    )
+    return state, mv, hit_rob, hit_obs, blocked
+
+
+def push_cubes(st: EnvStatic, params: EnvParams, state: State, moved: jax.Array) -> State:
+    """Robots that moved push the run of free cubes at their leading cell one cell ahead
+    (robots in index order, each seeing the pushes of the previous ones)."""
+    lead = leading_cell(st, state, state.pos, state.head)
+    ks = jnp.arange(4)
+    free = state.cube_status == C.CUBE_FREE
+    cube_pos = state.cube_pos
+    for i in range(st.n_robots):
+        d = DELTAS[state.head[i]]
+        cells = lead[i][None, :] + ks[:, None] * d[None, :]  # [4, 2]
+        match = jnp.all(cube_pos[None] == cells[:, None], axis=-1) & free[None]  # [4, M]
+        run = jnp.cumprod(match.any(axis=1).astype(jnp.int32)).sum()
+        beyond = lead[i] + jnp.minimum(run, 3) * d
+        ok = (run < 4) & ~blocked_cell(st, params, state.variant, beyond)
+        go = (match & (ks < run)[:, None]).any(axis=0) & moved[i] & ok
+        cube_pos = cube_pos + jnp.where(go[:, None], d[None, :], 0)
+    return state.replace(cube_pos=cube_pos)
+
+
+def sync_carried(st: EnvStatic, state: State) -> State:
+    """Carried cubes follow their lifter (one cell-run ahead of its origin)."""
+    r = jnp.arange(st.n_robots)
+    cell = state.pos + step_delta(st, jnp.asarray(st.carry_k)[r, state.head], state.head)
+    idx = jnp.where(state.carrying >= 0, state.carrying, st.n_cubes)
+    return state.replace(cube_pos=state.cube_pos.at[idx].set(cell, mode="drop"))

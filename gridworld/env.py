@@ -1,0 +1,321 @@
+"""The grid-world environment: construction (host tables), reset, step, auto-reset.
+
+``GridWorld`` holds only static structure; every table lives in ``EnvParams`` (jnp leaves) and
+is passed explicitly, so ``jax.jit(env.step)`` and ``jax.vmap`` work without baking tables in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gridworld import constants as C
+from gridworld import dynamics as D
+from gridworld import effectors as E
+from gridworld import generator as G
+from gridworld import observations as O
+from gridworld import tables as T
+from gridworld.types import EnvParams, EnvStatic, Observation, State
+
+
+def _ks(length_m: float, res: int, lo: int = 1) -> np.ndarray:
+    """i32[8] cells along each heading closest to ``length_m`` metres (at least ``lo``)."""
+    return np.array(
+        [max(lo, int(np.floor(length_m * res / ln + 0.5))) for ln in C.HEADING_LENGTH], np.int32
+    )
+
+
+def _pick_ks(ee: float, res: int) -> np.ndarray:
+    """i32[8, 3] cells whose centre lies within the pick-up ray's reach (-1 = unused slot)."""
+    out = np.full((8, 3), -1, np.int32)
+    lo, hi = ee * res, (ee + C.PICKUP_RAY + C.CUBE_SIZE / 2) * res
+    for h, ln in enumerate(C.HEADING_LENGTH):
+        ks = [k for k in range(1, 4 * res) if lo <= k * ln <= hi][:3]
+        if not ks:
+            ks = [max(1, int(np.floor((ee + C.STANDOFF_EXTRA) * res / ln + 0.5)))]
+        out[h, : len(ks)] = ks
+    return out
+
+
+def make_static(
+    robot_types: tuple[str, ...],
+    shape: tuple[int, int],
+    res: int,
+    n_variants: int,
+    n_cubes: int,
+    rescue: bool,
+    primitive_steps_per_cell: int,
+) -> tuple[EnvStatic, list[int]]:
+    """Static structure of a team; also returns the C-space radius (cells) of each class."""
+    radii = sorted({int(math.floor(C.RADIUS[t] * res)) for t in robot_types})
+    groups = list(dict.fromkeys(robot_types))
+    ee = [C.END_EFFECTOR[t] for t in robot_types]
+    st = EnvStatic(
+        rows=shape[0],
+        cols=shape[1],
+        map_size=res,
+        cells_per_metre=res,
+        n_variants=n_variants,
+        n_cubes=n_cubes,
+        path_slots=int(3.2 * res) + 2,
+        robot_types=tuple(robot_types),
+        type_id=np.array([C.ROBOT_TYPES.index(t) for t in robot_types], np.int32),
+        group=np.array([groups.index(t) for t in robot_types], np.int32),
+        cls=np.array([radii.index(int(math.floor(C.RADIUS[t] * res))) for t in robot_types]),
+        front_k=np.stack([_ks(e, res) for e in ee]),
+        carry_k=np.stack([_ks(C.CARRY_AHEAD, res) for _ in ee]),
+        drop_k=np.stack([_ks(C.DROP_AHEAD, res) for _ in ee]),
+        pick_k=np.stack([_pick_ks(e, res) for e in ee]),
+        standoff2=np.array(
+            [float(np.floor((e + C.STANDOFF_EXTRA) * res + 0.5)) ** 2 for e in ee], np.float32
+        ),
+        collide2=float((C.ROBOT_COLLISION_DISTANCE * res) ** 2),
+        sim_per_primitive=C.SIM_STEPS_PER_METRE / res / primitive_steps_per_cell,
+        rescue=rescue,
+    )
+    return st, radii
+
+
+def build_params(
+    st: EnvStatic, radii: list[int], variants: list[T.VariantGrids], gamma_primitive: float
+) -> EnvParams:
+    """Host precomputation of every table (numpy/scipy), returned as jnp leaves."""
+    h, w, res = st.rows, st.cols, st.cells_per_metre
+    free = np.stack([[T.configuration_space(v.obstacle, r) for v in variants] for r in radii])
+    nearest = np.stack([[T.nearest_free(f) for f in fk] for fk in free])
+    dist = np.stack([[T.all_pairs(f) for f in fk] for fk in free])
+    recep = np.stack(
+        [
+            [
+                T.receptacle_field(dist[k, i], nearest[k, i], free[k, i], v.receptacle_cell, res)
+                for i, v in enumerate(variants)
+            ]
+            for k in range(len(radii))
+        ]
+    )
+    any_free = free.any(axis=0)
+    los = np.stack(
+        [T.line_of_sight(v.obstacle, any_free[i].ravel()) for i, v in enumerate(variants)]
+    )
+    code = np.stack(
+        [
+            np.where(v.obstacle, C.OBSTACLE, np.where(v.receptacle, C.RECEPTACLE, C.FLOOR))
+            for v in variants
+        ]
+    ).astype(np.uint8)
+    crop = T.crop_offsets(st.map_size)
+    flat = lambda a: jnp.asarray(a.reshape(a.shape[: a.ndim - 2] + (h * w,)))  # noqa: E731
+    return EnvParams(
+        static_code=flat(code),
+        obstacle=flat(np.stack([v.obstacle for v in variants])),
+        deliver=flat(np.stack([v.deliver for v in variants])),
+        free=flat(free),
+        dist=jnp.asarray(dist),
+        nearest=jnp.asarray(nearest),
+        recep_field=jnp.asarray(recep),
+        los=jnp.asarray(los),
+        robot_spawn=flat(free & np.stack([v.robot_region for v in variants])[None]),
+        cube_spawn=flat(np.stack([v.cube_region for v in variants])),
+        stencil=jnp.asarray(T.camera_stencil(h, w, res)),
+        crop=jnp.asarray(crop),
+        inv_crop=jnp.asarray(T.inverse_crop(crop)),
+        gamma_primitive=jnp.float32(gamma_primitive),
+    )
+
+
+class GridWorld:
+    """Multi-robot grid world (gymnax/JaxMARL style: pure ``reset`` / ``step``).
+
+    Static attributes: ``n_robots``, ``robot_types``, ``map_size`` S, ``n_obs_channels`` C,
+    ``n_action_channels``, ``n_actions`` A = 2*S*S, ``state_shape`` (H, W, C), ``static``.
+    """
+
+    def __init__(
+        self,
+        variants: list[T.VariantGrids],
+        team: tuple[str, ...],
+        cells_per_metre: int,
+        n_cubes: int,
+        rescue: bool = False,
+        gamma_primitive: float = 0.95,
+        primitive_steps_per_cell: int = 1,
+        name: str = "custom",
+    ):
+        shape = variants[0].obstacle.shape
+        self.static, radii = make_static(
+            tuple(team),
+            shape,
+            cells_per_metre,
+            len(variants),
+            n_cubes,
+            rescue,
+            primitive_steps_per_cell,
+        )
+        self.name = name
+        self.default_params = build_params(self.static, radii, variants, gamma_primitive)
+        self._inv_crop = np.asarray(self.default_params.inv_crop)
+
+    # ----- static structure -------------------------------------------------------------
+    @property
+    def n_robots(self) -> int:
+        return self.static.n_robots
+
+    @property
+    def robot_types(self) -> tuple[str, ...]:
+        return self.static.robot_types
+
+    @property
+    def map_size(self) -> int:
+        return self.static.map_size
+
+    @property
+    def n_obs_channels(self) -> int:
+        return 4 if self.static.rescue else 5
+
+    @property
+    def n_action_channels(self) -> tuple[int, ...]:
+        return tuple(C.N_ACTION_CHANNELS[t] for t in self.robot_types)
+
+    @property
+    def n_actions(self) -> int:
+        return 2 * self.map_size * self.map_size
+
+    @property
+    def state_shape(self) -> tuple[int, int, int]:
+        return (self.static.rows, self.static.cols, self.n_obs_channels)
+
+    @property
+    def cells_per_metre(self) -> int:
+        return self.static.cells_per_metre
+
+    @property
+    def n_cubes(self) -> int:
+        return self.static.n_cubes
+
+    @property
+    def sim_steps_per_primitive(self) -> float:
+        return self.static.sim_per_primitive
+
+    # ----- API ----------------------------------------------------------------------------
+    def reset(self, key: jax.Array, params: EnvParams) -> tuple[Observation, State]:
+        """Random episode: (obs, state); every robot decides."""
+        state = G.random_state(self.static, params, key)
+        return self.observe_new(params, state)
+
+    def observe_new(self, params: EnvParams, state: State) -> tuple[Observation, State]:
+        """Write the robots' first camera views into memory and observe (after placing)."""
+        state = O.update_memory(self.static, params, state)
+        return O.observe(self.static, params, state), state
+
+    def place(self, params: EnvParams, pos, head, cubes, variant: int = 0):
+        """Hand-placed episode (tests, scripted set-ups): robots at pos [N, 2] with headings
+        head [N], cubes at cells [k, 2] (k <= M; the rest absent). Returns (obs, state)."""
+        m = self.static.n_cubes
+        cubes = np.asarray(cubes, np.int32).reshape(-1, 2)
+        cube_pos = np.zeros((m, 2), np.int32)
+        cube_pos[: len(cubes)] = cubes
+        status = np.where(np.arange(m) < len(cubes), C.CUBE_FREE, C.CUBE_DONE)
+        state = G.place_state(self.static, variant, pos, head, cube_pos, status)
+        return self.observe_new(params, state)
+
+    def step(self, key: jax.Array, state: State, actions: jax.Array, params: EnvParams):
+        """Store the deciding robots' actions, run primitive steps until a macro-action ends or
+        the episode ends, observe, auto-reset. Returns (obs, state, reward f32[N],
+        terminated bool[], truncated bool[], info)."""
+        k_plan, k_reset = jax.random.split(key)
+        st = self.static
+        state = D.plan(st, params, state, actions, k_plan)
+        state, ended, team_r, team_rd, dur, delivered = _run_until_decision(st, params, state)
+        terminated = jnp.all(state.cube_status == C.CUBE_DONE)
+        inactivity = jnp.where(delivered > 0, 0, state.inactivity)
+        truncated = ~terminated & (inactivity >= C.INACTIVITY_PER_ROBOT * st.n_robots)
+        done = terminated | truncated
+        ended = ended | done
+        reward = jnp.where(ended, state.reward_acc, 0.0)
+        state = state.replace(
+            inactivity=inactivity,
+            decide=ended,
+            active=state.active & ~ended,
+            reward_acc=jnp.where(ended, 0.0, state.reward_acc),
+        )
+        state = O.update_memory(st, params, state)
+        obs = O.observe(st, params, state)
+        info = self._info(state, team_r, team_rd, dur, ended)
+        info["final_observation"] = obs
+        obs_r, state_r = self.reset(k_reset, params)
+        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_r, state)
+        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_r, obs)
+        return obs, state, reward, terminated, truncated, info
+
+    def _info(self, state: State, team_r, team_rd, dur, ended) -> dict[str, jax.Array]:
+        q = jnp.float32(self.static.sim_per_primitive)
+        clock_sim = state.clock_primitive_steps.astype(jnp.float32) * q
+        return {
+            "team_reward": team_r.astype(jnp.float32),
+            "team_reward_discounted": team_rd.astype(jnp.float32),
+            "duration": dur,
+            "sim_steps": dur.astype(jnp.float32) * q,
+            "macro_sim_steps": jnp.where(ended, state.macro_sim, 0.0),
+            "clock_primitive_steps": state.clock_primitive_steps,
+            "clock_sim_steps": clock_sim,
+            "clock_seconds": clock_sim / C.SIM_STEPS_PER_SECOND,
+            "decisions": state.decisions,
+            "cubes_delivered": state.cubes_delivered,
+            "robot_collisions": state.robot_collisions,
+            "obstacle_collisions": state.obstacle_collisions,
+        }
+
+
+_LOOP_FIELDS = (
+    "pos", "head", "carrying", "cube_pos", "cube_status", "path_idx", "active", "budget",
+    "macro_sim", "macro_elapsed", "hit_robot", "hit_obstacle", "reward_acc", "carry_ref",
+    "clock_primitive_steps", "cubes_delivered", "robot_collisions", "obstacle_collisions",
+)  # fmt: skip
+
+
+def _run_until_decision(st: EnvStatic, params: EnvParams, state: State):
+    """lax.while_loop of primitive steps until some macro-action ended or no cube is left.
+
+    Only the fields that primitive steps change travel in the loop carry (the stored paths and
+    the memories are loop constants). Returns (state, ended bool[N], team reward f32[],
+    discounted team reward f32[], duration i32[], cubes delivered i32[])."""
+    cap = int(math.ceil(C.MACRO_STEP_CAP / st.sim_per_primitive)) + 8
+
+    def cond(c):
+        s, ended, _, _, _, dur, _ = c
+        left = jnp.any(s["cube_status"] != C.CUBE_DONE)
+        return ~ended.any() & left & (dur < cap)
+
+    def body(c):
+        s, _, tr, trd, g, dur, dl = c
+        full, ended, r, d = E.primitive_step(st, params, state.replace(**s))
+        s = {k: getattr(full, k) for k in _LOOP_FIELDS}
+        return s, ended, tr + r, trd + g * r, g * params.gamma_primitive, dur + 1, dl + d
+
+    f0 = jnp.float32(0.0)
+    s0 = {k: getattr(state, k) for k in _LOOP_FIELDS}
+    init = (
+        s0,
+        jnp.zeros((st.n_robots,), bool),
+        f0,
+        f0,
+        jnp.float32(1.0),
+        jnp.int32(0),
+        jnp.int32(0),
+    )
+    s, ended, tr, trd, _, dur, dl = jax.lax.while_loop(cond, body, init)
+    return state.replace(**s), ended, tr, trd, dur, dl
+
+
+def cell_to_action(env: GridWorld, state: State, robot, cell_rc, channel) -> jax.Array:
+    """Flat action c*S*S + i*S + j of robot ``robot`` whose pixel maps to world cell
+    ``cell_rc`` (i32[..., 2]; the nearest pixel when the cell is outside the local map).
+    Inverse of the egocentric action mapping; broadcasts over robot/cell/channel."""
+    s = env.map_size
+    robot = jnp.asarray(robot)
+    rel = jnp.clip(jnp.asarray(cell_rc) - state.pos[robot], -s, s) + s
+    pix = jnp.asarray(env._inv_crop)[state.head[robot], rel[..., 0], rel[..., 1]]
+    return (jnp.asarray(channel) * s * s + pix).astype(jnp.int32)

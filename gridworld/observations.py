@@ -1,0 +1,167 @@
+"""Observations: per-robot persistent memory (mist), egocentric local maps, global state map.
+
+Everything is built once per env step with gathers from the precomputed tables; nothing here
+runs inside the primitive-step loop. Shapes: N robots, n = H*W cells, S local map size.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from gridworld import constants as C
+from gridworld import dynamics as D
+from gridworld.types import EnvParams, EnvStatic, Observation, State
+
+DIST_SCALE = 0.25  # distance channels hold 0.25 * metres (spec §3.3)
+
+
+def true_codes(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
+    """u8[n] the layout's codes with free cubes drawn (what a camera would see)."""
+    code = params.static_code[state.variant]
+    idx = jnp.where(state.cube_status == C.CUBE_FREE, D.flat(st, state.cube_pos), st.n_cells)
+    return code.at[idx].set(jnp.uint8(C.CUBE), mode="drop")
+
+
+def visible(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
+    """bool[N, n] cells each robot's camera sees now (trapezoid and wall occlusion)."""
+
+    def one(pos, head):
+        win = jax.lax.dynamic_slice(
+            params.stencil[head], (st.rows - 1 - pos[0], st.cols - 1 - pos[1]), (st.rows, st.cols)
+        )
+        bits = params.los[state.variant, D.flat(st, pos)]
+        los = ((bits[:, None] >> jnp.arange(8, dtype=jnp.uint8)) & 1).reshape(-1)
+        return win.reshape(-1) & (los[: st.n_cells] > 0)
+
+    return jax.vmap(one)(state.pos, state.head)
+
+
+def update_memory(st: EnvStatic, params: EnvParams, state: State) -> State:
+    """Every robot writes what its camera sees into its persistent memory."""
+    seen = visible(st, params, state)
+    code = true_codes(st, params, state)
+    return state.replace(memory=jnp.where(seen, code[None, :], state.memory))
+
+
+def _body_cells(st: EnvStatic, state: State) -> tuple[jax.Array, jax.Array]:
+    """(cells i32[N, K+1, 2], valid bool[N, K+1]): origin and the cells ahead up to the front."""
+    kmax = int(st.front_k.max())
+    ks = jnp.arange(kmax + 1)
+    front = jnp.asarray(st.front_k)[jnp.arange(st.n_robots), state.head]
+    cells = state.pos[:, None, :] + ks[None, :, None] * D.DELTAS[state.head][:, None, :]
+    return cells, (ks[None, :] <= front[:, None]) & D.in_room(st, cells)
+
+
+def robot_layers(st: EnvStatic, state: State) -> tuple[jax.Array, jax.Array]:
+    """(code u8[n] robot group codes, value f32[n] robot map) of all robots at true poses."""
+    cells, ok = _body_cells(st, state)
+    idx = jnp.where(ok, D.flat(st, cells), st.n_cells)
+    group = jnp.asarray(st.group, jnp.uint8) + jnp.uint8(C.ROBOT0)
+    code = (
+        jnp.zeros((st.n_cells,), jnp.uint8)
+        .at[idx]
+        .set(jnp.broadcast_to(group[:, None], idx.shape), mode="drop")
+    )
+    empty_lifter = (jnp.asarray(st.type_id) == C.LIFTING) & (state.carrying < 0)
+    val = jnp.where(empty_lifter, 0.5, 1.0).astype(jnp.float32)
+    value = (
+        jnp.zeros((st.n_cells,), jnp.float32)
+        .at[idx]
+        .max(jnp.broadcast_to(val[:, None], idx.shape), mode="drop")
+    )
+    carried = state.cube_status == C.CUBE_CARRIED
+    cidx = jnp.where(carried, D.flat(st, state.cube_pos), st.n_cells)
+    value = value.at[cidx].max(1.0, mode="drop")
+    return code, value
+
+
+def intention_ramps(st: EnvStatic, state: State) -> jax.Array:
+    """f32[N, n] each active robot's remaining path, clip(1 - s, 0, 1) with s metres along it."""
+    k = jnp.arange(st.path_slots)[None, :]
+    start = jnp.take_along_axis(state.path_cost, state.path_idx[:, None], axis=1)
+    s = (state.path_cost - start) / (C.COST_STRAIGHT * st.cells_per_metre)
+    val = jnp.clip(1.0 - s, 0.0, 1.0)
+    ok = state.active[:, None] & (k >= state.path_idx[:, None]) & (k <= state.path_len[:, None])
+    idx = jnp.where(ok, D.flat(st, state.path), st.n_cells)
+
+    def one(i, v):
+        return jnp.zeros((st.n_cells,), jnp.float32).at[i].max(v, mode="drop")
+
+    return jax.vmap(one)(idx, val.astype(jnp.float32))
+
+
+def _self_distance(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
+    """f32[N, n] shortest-path metres from each robot (unreachable: each row's maximum)."""
+    cls = jnp.asarray(st.cls)
+    src = params.nearest[cls, state.variant, D.flat(st, state.pos)]
+    row = params.dist[cls, state.variant, src].astype(jnp.float32)
+    ok = row < C.UNREACHABLE
+    metres = row / (C.COST_STRAIGHT * st.cells_per_metre)
+    top = jnp.max(jnp.where(ok, metres, 0.0), axis=1, keepdims=True)
+    return jnp.where(ok, metres, top)
+
+
+def local_maps(st, params, state, robot_code, robot_value, self_dist, ramps) -> jax.Array:
+    """f32[N, S, S, C] egocentric robot-up crops of every robot's channels.
+
+    The channels are first stacked per robot in world frame ([N, n + 1, C], the extra row is
+    "outside the room"), then cropped with one row gather per pixel."""
+    n, s = st.n_robots, st.map_size
+    others = jnp.where(~jnp.eye(n, dtype=bool)[:, :, None], ramps[None], 0.0).max(axis=1)
+    code = jnp.where(robot_code[None] > 0, robot_code[None], state.memory)
+    chans = [code.astype(jnp.float32) / 8.0, jnp.broadcast_to(robot_value, (n, st.n_cells))]
+    outside = [C.OBSTACLE / 8.0, 0.0]
+    if not st.rescue:
+        chans.append(params.recep_field[jnp.asarray(st.cls), state.variant])
+        outside.append(-1.0)
+    chans += [self_dist, others]
+    outside += [-1.0, 0.0]
+    world = jnp.stack(chans, axis=-1)  # [N, n, C]
+    world = jnp.concatenate([world, jnp.broadcast_to(jnp.array(outside), (n, 1, len(chans)))], 1)
+    cells = state.pos[:, None, None, :] + params.crop[state.head]  # [N, S, S, 2]
+    f = jnp.where(D.in_room(st, cells), D.flat(st, cells), st.n_cells).reshape(n, s * s)
+    crop = jax.vmap(lambda w, i: w[i])(world, f)  # [N, S*S, C]
+    first = 2
+    last = len(chans) - 1
+    dist = crop[..., first:last]
+    top = jnp.max(dist, axis=1, keepdims=True)
+    dist = jnp.where(dist < 0, top, dist)
+    dist = DIST_SCALE * (dist - jnp.min(dist, axis=1, keepdims=True))
+    crop = jnp.concatenate([crop[..., :first], dist, crop[..., last:]], axis=-1)
+    return crop.reshape(n, s, s, len(chans))
+
+
+def global_map(st, params, state, robot_code, robot_value, self_dist, ramps) -> jax.Array:
+    """f32[H, W, C] the whole room, true content, same channel meanings (no mist)."""
+    code = true_codes(st, params, state)
+    over = jnp.where(robot_code > 0, robot_code, code).astype(jnp.float32) / 8.0
+    chans = [over, robot_value]
+    if not st.rescue:
+        recep = params.recep_field[int(st.cls[0]), state.variant]
+        chans.append(DIST_SCALE * (recep - recep.min()))
+    sd = self_dist.min(axis=0)
+    chans.append(DIST_SCALE * (sd - sd.min()))
+    chans.append(ramps.max(axis=0))
+    return jnp.stack(chans, axis=-1).reshape(st.rows, st.cols, len(chans))
+
+
+def action_mask(st: EnvStatic) -> jax.Array:
+    """bool[N, A] channel 1 is illegal for pushing robots."""
+    s2 = st.map_size * st.map_size
+    chans = jnp.asarray([C.N_ACTION_CHANNELS[t] for t in st.robot_types])
+    return jnp.arange(2 * s2)[None, :] < (chans[:, None] * s2)
+
+
+def observe(st: EnvStatic, params: EnvParams, state: State) -> Observation:
+    """Observation of ``state`` (call after ``update_memory``)."""
+    robot_code, robot_value = robot_layers(st, state)
+    self_dist = _self_distance(st, params, state)
+    ramps = intention_ramps(st, state)
+    args = (st, params, state, robot_code, robot_value, self_dist, ramps)
+    return Observation(
+        local=local_maps(*args),
+        state=global_map(*args),
+        action_mask=action_mask(st),
+        decide=state.decide,
+    )

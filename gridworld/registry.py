@@ -1,0 +1,99 @@
+"""The 16 scenario names of the paper, ``make`` and ``make_custom``, and grid-drawn envs."""
+
+from __future__ import annotations
+
+from gridworld import constants as C
+from gridworld import layouts
+from gridworld import tables as T
+from gridworld.env import GridWorld
+
+TEAMS = {
+    "4L": ("lifting",) * 4,
+    "4P": ("pushing",) * 4,
+    "4R": ("rescue",) * 4,
+    "2L2P": ("lifting", "lifting", "pushing", "pushing"),
+    "2L2T": ("lifting", "lifting", "throwing", "throwing"),
+}
+SCENARIOS = (
+    "4L-SmallEmpty", "4L-SmallDivider", "4L-LargeEmpty", "4L-LargeDoors", "4L-LargeTunnels",
+    "4L-LargeRooms", "4P-SmallEmpty", "4P-SmallDivider", "4P-LargeEmpty", "4R-SmallEmpty",
+    "4R-LargeEmpty", "2L2P-LargeEmpty", "2L2P-LargeDoors", "2L2P-LargeRooms", "2L2T-LargeEmpty",
+    "2L2T-LargeDoors",
+)  # fmt: skip
+RESOLUTIONS = (24, 48, 96)
+OVERRIDES = ("gamma_primitive", "primitive_steps_per_cell", "n_cubes")
+
+
+def _check_overrides(cells_per_metre: int, overrides: dict) -> None:
+    if not isinstance(cells_per_metre, int) or cells_per_metre < 8:
+        raise ValueError(
+            f"cells_per_metre must be an int >= 8 (tested: {RESOLUTIONS}), got {cells_per_metre!r}"
+        )
+    bad = sorted(set(overrides) - set(OVERRIDES))
+    if bad:
+        raise ValueError(f"unknown parameter(s) {bad}; allowed: {', '.join(OVERRIDES)}")
+    g = overrides.get("gamma_primitive", 0.95)
+    if not 0.0 < float(g) <= 1.0:
+        raise ValueError(f"gamma_primitive must be in (0, 1], got {g!r}")
+    k = overrides.get("primitive_steps_per_cell", 1)
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"primitive_steps_per_cell must be an int >= 1, got {k!r}")
+    m = overrides.get("n_cubes", 1)
+    if not isinstance(m, int) or m < 1:
+        raise ValueError(f"n_cubes must be an int >= 1, got {m!r}")
+
+
+def _check_team(team) -> tuple[str, ...]:
+    team = tuple(team)
+    bad = [t for t in team if t not in C.ROBOT_TYPES]
+    if not team or bad:
+        raise ValueError(f"bad robot type(s) {bad or team!r}; allowed: {', '.join(C.ROBOT_TYPES)}")
+    if "rescue" in team and set(team) != {"rescue"}:
+        raise ValueError(f"rescue robots cannot be mixed with other types, got {team!r}")
+    return team
+
+
+def make_custom(
+    layout: str, team, cells_per_metre: int = 24, name: str | None = None, **overrides
+) -> GridWorld:
+    """Any layout (``layouts.LAYOUTS``) with any team of robot types (``ROBOT_TYPES``).
+
+    Overrides: gamma_primitive (default 0.95), primitive_steps_per_cell (default 1),
+    n_cubes (default 10 small / 20 large)."""
+    if layout not in layouts.LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; allowed: {', '.join(layouts.LAYOUTS)}")
+    team = _check_team(team)
+    _check_overrides(cells_per_metre, overrides)
+    rescue = team[0] == "rescue"
+    radius = max(C.RADIUS[t] for t in team)
+    variants = T.layout_variants(layout, cells_per_metre, radius, rescue=rescue)
+    n_cubes = overrides.pop("n_cubes", 10 if layout.startswith("Small") else 20)
+    return GridWorld(
+        variants,
+        team,
+        cells_per_metre,
+        n_cubes,
+        rescue=rescue,
+        name=name or f"{layout}:{'+'.join(team)}",
+        **overrides,
+    )
+
+
+def make(name: str, cells_per_metre: int = 24, **overrides) -> GridWorld:
+    """One of the paper's 16 scenarios (``SCENARIOS``), e.g. ``make("4L-LargeDoors")``."""
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; allowed: {', '.join(SCENARIOS)}")
+    team, layout = name.split("-")
+    return make_custom(layout, TEAMS[team], cells_per_metre, name=name, **overrides)
+
+
+def make_from_grid(
+    rows: list[str], team, cells_per_metre: int = 24, n_cubes: int = 4, **overrides
+) -> GridWorld:
+    """An env on a hand-drawn grid ('#' obstacle, '.' floor, 'R' receptacle), one variant."""
+    team = _check_team(team)
+    _check_overrides(cells_per_metre, {**overrides, "n_cubes": n_cubes})
+    rescue = team[0] == "rescue"
+    return GridWorld(
+        [T.grid_variant(rows)], team, cells_per_metre, n_cubes, rescue=rescue, **overrides
+    )

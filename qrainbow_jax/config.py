@@ -1,0 +1,406 @@
+"""Learner configuration: frozen dataclasses validated once, presets, and ``key=value`` overrides.
+
+Defaults follow algo-spec §8 for the asynchronous multi-robot task; ``task="smac"`` in
+:func:`preset` gives the synchronous SMAC-like variant (GRU agents, Adam 1e-3, γ 0.99, clip 10,
+hard target every 200 updates). Every switch of algo-spec §5 is a field of :class:`LearnerConfig`.
+
+A bad value raises ``ValueError`` naming the field, the value and the allowed range or choices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+MIXERS = ("qatten", "qmix", "vdn", "none")
+AGENTS = ("qmap", "mlp", "gru")
+MULTISTEP = ("none", "nstep")
+DISTRIBUTIONAL = ("off", "qr")
+DISCOUNT_MODES = ("duration", "per_decision")
+LOSSES = ("mse", "huber")
+OPTIMISERS = ("adam", "sgd")
+TARGET_UPDATES = ("hard", "soft")
+IS_NORMS = ("batch", "buffer")
+IQL_REWARDS = ("team", "agent")
+DUELING_MEAN = ("all", "available")
+
+
+def _choice(cls: str, field: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{cls}.{field}={value!r} is not one of {list(choices)}")
+
+
+def _range(
+    cls: str,
+    field: str,
+    value: Any,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    integer: bool = False,
+) -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if integer:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    if ok and isinstance(value, float) and not math.isfinite(value):
+        ok = False
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value < hi if hi_open else value <= hi
+    if not ok:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        lo_s = "-inf" if lo is None else repr(lo)
+        hi_s = "inf" if hi is None else repr(hi)
+        kind = "an integer" if integer else "a number"
+        raise ValueError(f"{cls}.{field}={value!r} must be {kind} in {left}{lo_s}, {hi_s}{right}")
+
+
+def _bool(cls: str, field: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ValueError(f"{cls}.{field}={value!r} must be a bool (True or False)")
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """Agent network sizes (algo-spec §2.1). Consumed by the trainer when it builds the networks.
+
+    ``agent="qmap"`` is the per-robot-type fully convolutional Q-map net of the robot task,
+    ``"mlp"``/``"gru"`` the vector-observation agents of the SMAC-like task.
+    """
+
+    agent: str = "qmap"
+    hidden_dim: int = 64
+    trunk_channels: tuple[int, ...] = (32, 64, 64)
+    state_embed_dim: int = 256
+    obs_last_action: bool = True
+    obs_agent_id: bool = True
+    dueling_mean_over: str = "all"
+    noisy_sigma0: float = 0.5
+
+    def __post_init__(self) -> None:
+        n = "NetworkConfig"
+        _choice(n, "agent", self.agent, AGENTS)
+        _range(n, "hidden_dim", self.hidden_dim, 1, integer=True)
+        if not self.trunk_channels or any(
+            not isinstance(c, int) or isinstance(c, bool) or c < 1 for c in self.trunk_channels
+        ):
+            raise ValueError(
+                f"{n}.trunk_channels={self.trunk_channels!r} must be a non-empty tuple of "
+                "integers >= 1"
+            )
+        _range(n, "state_embed_dim", self.state_embed_dim, 1, integer=True)
+        _bool(n, "obs_last_action", self.obs_last_action)
+        _bool(n, "obs_agent_id", self.obs_agent_id)
+        _choice(n, "dueling_mean_over", self.dueling_mean_over, DUELING_MEAN)
+        _range(n, "noisy_sigma0", self.noisy_sigma0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class MixerConfig:
+    """Mixer choice and Qatten/QMIX dimensions (algo-spec §2.2, §2.3 defaults)."""
+
+    kind: str = "qatten"
+    n_heads: int = 4
+    embed_dim: int = 32
+    hypernet_embed: int = 64
+    weighted_head: bool = True
+    state_bias: bool = True
+    nonlinear: bool = False
+    mask_dead: bool = False
+    attend_reg_coef: float = 0.01
+    qmix_embed_dim: int = 32
+
+    def __post_init__(self) -> None:
+        n = "MixerConfig"
+        _choice(n, "kind", self.kind, MIXERS)
+        _range(n, "n_heads", self.n_heads, 1, integer=True)
+        _range(n, "embed_dim", self.embed_dim, 1, integer=True)
+        _range(n, "hypernet_embed", self.hypernet_embed, 1, integer=True)
+        _range(n, "qmix_embed_dim", self.qmix_embed_dim, 1, integer=True)
+        for f in ("weighted_head", "state_bias", "nonlinear", "mask_dead"):
+            _bool(n, f, getattr(self, f))
+        _range(n, "attend_reg_coef", self.attend_reg_coef, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    """Replay buffer settings (algo-spec §3.2, §3.4, §8): ``per`` switches prioritised replay."""
+
+    per: bool = True
+    capacity: int = 10_000
+    batch_size: int = 32
+    alpha: float = 0.5
+    beta0: float = 0.4
+    beta_final: float = 1.0
+    eps: float = 1e-6
+    is_norm: str = "batch"
+
+    def __post_init__(self) -> None:
+        n = "ReplayConfig"
+        _bool(n, "per", self.per)
+        _range(n, "capacity", self.capacity, 1, integer=True)
+        _range(n, "batch_size", self.batch_size, 1, integer=True)
+        _range(n, "alpha", self.alpha, 0.0, 1.0)
+        _range(n, "beta0", self.beta0, 0.0, 1.0)
+        _range(n, "beta_final", self.beta_final, 0.0, 1.0)
+        _range(n, "eps", self.eps, 0.0, lo_open=True)
+        _choice(n, "is_norm", self.is_norm, IS_NORMS)
+        if self.batch_size > self.capacity:
+            raise ValueError(
+                f"ReplayConfig.batch_size={self.batch_size} must be <= capacity={self.capacity}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """Everything the learner's loss and update need (algo-spec §3–§5, §8).
+
+    Defaults: the robot task with Qrainbow proper (Qatten + double + dueling + PER, async).
+    ``lr``, ``gamma``, ``mixer.attend_reg_coef``, ``target_period``, ``tau`` and ``grad_clip``
+    are only *defaults* of :class:`qrainbow_jax.learner.HyperParams`, which the update takes
+    as traced scalars so that a trainer can vmap over settings.
+    """
+
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    mixer: MixerConfig = dataclasses.field(default_factory=MixerConfig)
+    replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
+    # Rainbow switches (algo-spec §5)
+    double_q: bool = True
+    dueling: bool = True
+    multistep: str = "none"
+    n_steps: int = 3
+    distributional: str = "off"
+    n_quantiles: int = 51
+    noisy: bool = False
+    async_macro: bool = True
+    discount_mode: str = "duration"
+    bootstrap_on_truncation: bool = False
+    iql_reward: str = "team"
+    # loss and optimiser
+    loss: str = "mse"
+    huber_delta: float = 1.0
+    grad_clip: float = 100.0
+    optimiser: str = "sgd"
+    lr: float = 0.01
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    adam_eps: float = 1e-8
+    gamma: float = 0.98
+    target_update: str = "hard"
+    target_period: int = 1000
+    tau: float = 1.0
+
+    def __post_init__(self) -> None:
+        n = "LearnerConfig"
+        for f, t in (("network", NetworkConfig), ("mixer", MixerConfig), ("replay", ReplayConfig)):
+            if not isinstance(getattr(self, f), t):
+                raise ValueError(f"{n}.{f}={getattr(self, f)!r} must be a {t.__name__}")
+        for f in ("double_q", "dueling", "noisy", "async_macro", "bootstrap_on_truncation"):
+            _bool(n, f, getattr(self, f))
+        _choice(n, "multistep", self.multistep, MULTISTEP)
+        _range(n, "n_steps", self.n_steps, 1, integer=True)
+        _choice(n, "distributional", self.distributional, DISTRIBUTIONAL)
+        _range(n, "n_quantiles", self.n_quantiles, 1, integer=True)
+        _choice(n, "discount_mode", self.discount_mode, DISCOUNT_MODES)
+        _choice(n, "iql_reward", self.iql_reward, IQL_REWARDS)
+        _choice(n, "loss", self.loss, LOSSES)
+        _range(n, "huber_delta", self.huber_delta, 0.0, lo_open=True)
+        _range(n, "grad_clip", self.grad_clip, 0.0, lo_open=True)
+        _choice(n, "optimiser", self.optimiser, OPTIMISERS)
+        _range(n, "lr", self.lr, 0.0, lo_open=True)
+        _range(n, "momentum", self.momentum, 0.0, 1.0, hi_open=True)
+        _range(n, "weight_decay", self.weight_decay, 0.0)
+        _range(n, "adam_eps", self.adam_eps, 0.0, lo_open=True)
+        _range(n, "gamma", self.gamma, 0.0, 1.0)
+        _choice(n, "target_update", self.target_update, TARGET_UPDATES)
+        _range(n, "target_period", self.target_period, 1, integer=True)
+        _range(n, "tau", self.tau, 0.0, 1.0, lo_open=True)
+        if self.target_update == "hard" and self.tau != 1.0:
+            raise ValueError(f"{n}.tau={self.tau!r} must be 1.0 with target_update='hard'")
+        if not self.async_macro and self.discount_mode != "duration":
+            # harmless (dur ≡ 1 makes the modes equal) but almost certainly a config slip
+            pass
+
+    # derived values
+    @property
+    def per(self) -> bool:
+        return self.replay.per
+
+    @property
+    def mixer_kind(self) -> str:
+        return self.mixer.kind
+
+    @property
+    def effective_n_steps(self) -> int:
+        return self.n_steps if self.multistep == "nstep" else 1
+
+    @property
+    def n_heads_out(self) -> int:
+        """Trailing value dimension of the agent heads: 1 (expected value) or N quantiles."""
+        return self.n_quantiles if self.distributional == "qr" else 1
+
+
+# --------------------------------------------------------------------------------------------
+# presets
+
+_SUB = {"network": NetworkConfig, "mixer": MixerConfig, "replay": ReplayConfig}
+
+
+def _robot_base() -> dict[str, Any]:
+    return {}
+
+
+def _smac_base() -> dict[str, Any]:
+    return {
+        "network": NetworkConfig(agent="gru", hidden_dim=64),
+        "replay": ReplayConfig(capacity=5000, batch_size=128, alpha=0.5),
+        "async_macro": False,
+        "discount_mode": "duration",
+        "bootstrap_on_truncation": True,
+        "optimiser": "adam",
+        "lr": 1e-3,
+        "momentum": 0.0,
+        "weight_decay": 0.0,
+        "grad_clip": 10.0,
+        "gamma": 0.99,
+        "target_period": 200,
+    }
+
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    # Qrainbow proper: Qatten + double + dueling + PER (+ Mac-JERTs in the async task)
+    "qrainbow": {},
+    # the mixers without the Rainbow parts (double Q stays: it is the PyMARL target)
+    "qatten": {"mixer.kind": "qatten", "dueling": False, "replay.per": False},
+    "qmix": {"mixer.kind": "qmix", "dueling": False, "replay.per": False},
+    "vdn": {"mixer.kind": "vdn", "dueling": False, "replay.per": False},
+    "iql": {"mixer.kind": "none", "dueling": False, "replay.per": False},
+    # the paper's robot baseline: independent double DQN with the Spatial Intention Maps settings
+    "iql_sim": {
+        "mixer.kind": "none",
+        "dueling": False,
+        "replay.per": False,
+        "optimiser": "sgd",
+        "lr": 0.01,
+        "momentum": 0.9,
+        "weight_decay": 1e-4,
+        "loss": "huber",
+        "grad_clip": 100.0,
+        "discount_mode": "per_decision",
+        "gamma": 0.85,
+        "target_period": 1000,
+        "iql_reward": "agent",
+    },
+}
+PRESETS = tuple(_PRESETS)
+TASKS = ("robot", "smac")
+
+
+def _apply(cfg: LearnerConfig, overrides: Mapping[str, Any]) -> LearnerConfig:
+    top: dict[str, Any] = {}
+    sub: dict[str, dict[str, Any]] = {k: {} for k in _SUB}
+    top_fields = {f.name for f in dataclasses.fields(LearnerConfig)}
+    for key, value in overrides.items():
+        if "." in key:
+            section, field = key.split(".", 1)
+            if section not in _SUB:
+                raise ValueError(
+                    f"unknown config section {section!r} in {key!r}; sections: {list(_SUB)}"
+                )
+            names = {f.name for f in dataclasses.fields(_SUB[section])}
+            if field not in names:
+                raise ValueError(f"unknown field {key!r}; {section} fields: {sorted(names)}")
+            sub[section][field] = value
+        elif key in top_fields:
+            top[key] = value
+        else:
+            owners = [s for s, c in _SUB.items() if key in {f.name for f in dataclasses.fields(c)}]
+            if len(owners) != 1:
+                raise ValueError(
+                    f"unknown config field {key!r}; LearnerConfig fields: {sorted(top_fields)} "
+                    f"(nested fields as section.field, sections {list(_SUB)})"
+                )
+            sub[owners[0]][key] = value
+    for section, values in sub.items():
+        if values:
+            base = top.get(section, getattr(cfg, section))
+            top[section] = dataclasses.replace(base, **values)
+    return dataclasses.replace(cfg, **top)
+
+
+def preset(name: str, task: str = "robot", **overrides: Any) -> LearnerConfig:
+    """A named preset for ``task`` ("robot" or "smac") with optional overrides.
+
+    Overrides are field names of :class:`LearnerConfig`, nested ones as ``"section__field"``
+    keyword (``mixer__kind="vdn"``) or unambiguous nested names (``per=False``, ``alpha=0.6``).
+    """
+    if name not in _PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {list(PRESETS)}")
+    _choice("preset", "task", task, TASKS)
+    base = LearnerConfig()
+    if task == "smac":
+        base = _apply(base, _smac_base())
+    cfg = _apply(base, _PRESETS[name])
+    return _apply(cfg, {k.replace("__", "."): v for k, v in overrides.items()})
+
+
+def _parse_value(text: str, current: Any) -> Any:
+    t = text.strip()
+    if isinstance(current, bool):
+        low = t.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"cannot parse {text!r} as a bool")
+    if isinstance(current, int):
+        try:
+            return int(t)
+        except ValueError:
+            f = float(t)
+            if f.is_integer():
+                return int(f)
+            raise ValueError(f"cannot parse {text!r} as an integer") from None
+    if isinstance(current, float):
+        return float(t)
+    if isinstance(current, tuple):
+        return tuple(int(x) for x in t.strip("()[] ").split(",") if x.strip())
+    return t
+
+
+def _current(cfg: LearnerConfig, key: str) -> Any:
+    if "." in key:
+        section, field = key.split(".", 1)
+        return getattr(getattr(cfg, section, None), field, None)
+    if hasattr(cfg, key) and not isinstance(getattr(type(cfg), key, None), property):
+        return getattr(cfg, key)
+    for s in _SUB:
+        if hasattr(getattr(cfg, s), key):
+            return getattr(getattr(cfg, s), key)
+    return None
+
+
+def with_overrides(cfg: LearnerConfig, *assignments: str) -> LearnerConfig:
+    """Apply CLI-style ``"key=value"`` strings (``"mixer.kind=vdn"``, ``"lr=1e-3"``, ``"per=off"``).
+
+    Values are parsed to the type of the current field.
+    """
+    parsed: dict[str, Any] = {}
+    for a in assignments:
+        if "=" not in a:
+            raise ValueError(f"override {a!r} must look like key=value")
+        key, text = a.split("=", 1)
+        key = key.strip()
+        parsed[key] = _parse_value(text, _current(cfg, key))
+    return _apply(cfg, parsed)
+
+
+def to_dict(cfg: LearnerConfig) -> dict[str, Any]:
+    """Plain nested dict (for logging)."""
+    return dataclasses.asdict(cfg)

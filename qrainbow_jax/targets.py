@@ -1,0 +1,150 @@
+"""Bootstrap actions, discounts and returns for Mac-JERT targets (algo-spec §3.1, §3.5, §4.3).
+
+Pure per-example functions on plain arrays (rlax style): each asserts its ranks at entry and the
+caller vmaps over the batch. Nothing here knows about networks or mixers.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+NEG_INF = -1e10  # value given to unavailable actions before every argmax (algo-spec §3.1)
+
+
+def masked_argmax(q: jax.Array, avail: jax.Array) -> jax.Array:
+    """Per-agent argmax over available actions. q: f32[N, A], avail: bool[N, A] -> i32[N].
+
+    An agent with no available action falls back to the plain argmax (never happens in a valid
+    record; keeps the result in range).
+    """
+    chex.assert_rank([q, avail], 2)
+    chex.assert_equal_shape([q, avail])
+    any_avail = jnp.any(avail, axis=-1, keepdims=True)
+    use = jnp.logical_or(avail, jnp.logical_not(any_avail))
+    return jnp.argmax(jnp.where(use, q, NEG_INF), axis=-1).astype(jnp.int32)
+
+
+def bootstrap_actions(
+    q_next_online: jax.Array,
+    q_next_target: jax.Array,
+    avail_next: jax.Array,
+    done_next: jax.Array,
+    act: jax.Array,
+    double_q: bool,
+) -> jax.Array:
+    """Joint action m'* at t_{j+1} for the target (algo-spec §4.3).
+
+    Agents with ``done_next`` re-plan: masked argmax of the online Q (``double_q``) or of the
+    target Q. Undone agents keep executing ``act`` — no availability mask is applied to them.
+
+    Args:
+      q_next_online: f32[N, A] online Q_i(τ_{j+1}, ·) (expected values).
+      q_next_target: f32[N, A] target Q_i(τ_{j+1}, ·; θ⁻).
+      avail_next: bool[N, A] availability at t_{j+1}.
+      done_next: bool[N] agent's macro-action ended at t_{j+1}.
+      act: i32[N] macro-action executed during transition j.
+      double_q: static switch.
+
+    Returns:
+      i32[N] the bootstrap joint action.
+    """
+    chex.assert_rank([q_next_online, q_next_target, avail_next, done_next, act], [2, 2, 2, 1, 1])
+    selector = q_next_online if double_q else q_next_target
+    free = masked_argmax(selector, avail_next)
+    return jnp.where(done_next, free, act.astype(jnp.int32))
+
+
+def no_bootstrap(
+    terminated: jax.Array, truncated: jax.Array, bootstrap_on_truncation: bool
+) -> jax.Array:
+    """The record's ``terminal`` flag: termination always; a time-limit end iff not bootstrapping.
+
+    Every episode end is a joint boundary (``done_next`` all True); only this flag decides
+    whether the target bootstraps from the stored final state (algo-spec §4.2).
+    """
+    truncated_stop = jnp.logical_and(truncated, not bootstrap_on_truncation)
+    return jnp.logical_or(terminated, truncated_stop)
+
+
+def transition_discount(gamma: jax.Array | float, dur: jax.Array, discount_mode: str) -> jax.Array:
+    """γ^dur ("duration", paper eq. 3 with t_c) or γ ("per_decision"). dur: i32[] -> f32[]."""
+    chex.assert_rank(dur, 0)
+    gamma = jnp.asarray(gamma, jnp.float32)
+    if discount_mode == "duration":
+        return gamma ** dur.astype(jnp.float32)
+    if discount_mode == "per_decision":
+        return gamma
+    raise ValueError(f"discount_mode={discount_mode!r} is not one of ['duration', 'per_decision']")
+
+
+def macro_reward(rewards: jax.Array, gamma: jax.Array | float, discount_mode: str) -> jax.Array:
+    """r^c = Σ_k γ^k r_k over the primitive rewards of one transition (plain sum per_decision).
+
+    Reference helper for wrappers and tests. rewards: f32[dur] -> f32[].
+    """
+    chex.assert_rank(rewards, 1)
+    if discount_mode == "per_decision":
+        return jnp.sum(rewards)
+    k = jnp.arange(rewards.shape[0], dtype=jnp.float32)
+    return jnp.sum(jnp.asarray(gamma, jnp.float32) ** k * rewards)
+
+
+def one_step_return(
+    rc: jax.Array,
+    dur: jax.Array,
+    terminal: jax.Array,
+    gamma: jax.Array | float,
+    discount_mode: str,
+) -> tuple[jax.Array, jax.Array]:
+    """(G, bootstrap factor) for a 1-step Mac-JERT target: y = G + factor · Q⁻_tot(next).
+
+    factor = (1 − terminal) · γ^dur (or γ in per_decision mode).
+    """
+    chex.assert_rank([rc, dur, terminal], 0)
+    disc = transition_discount(gamma, dur, discount_mode)
+    return rc.astype(jnp.float32), disc * (1.0 - terminal.astype(jnp.float32))
+
+
+def nstep_return(
+    rc: jax.Array,
+    dur: jax.Array,
+    terminal: jax.Array,
+    valid: jax.Array,
+    gamma: jax.Array | float,
+    discount_mode: str,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """n-step return over a window of n consecutive joint macro-transitions (algo-spec §3.5).
+
+    G = Σ_{k<n'} Γ_k rc_k with Γ_0 = 1, Γ_{k+1} = Γ_k · γ^{dur_k}; n' = min(n, records up to and
+    including the first terminal, leading valid records). ``valid[k]`` must be 0 for padding and
+    for records past an episode end (another episode). Record 0 must be valid.
+
+    Args:
+      rc, dur, terminal, valid: [n] per-record fields of the window, in time order.
+      gamma: discount per primitive step (duration mode) or per decision.
+      discount_mode: "duration" | "per_decision".
+
+    Returns:
+      (G f32[], bootstrap factor f32[] = Γ_{n'} · (1 − terminal_{n'−1}), last index i32[] = n'−1:
+      the record whose next_* fields and done_next/act/avail_next give the bootstrap).
+    """
+    chex.assert_rank([rc, dur, terminal, valid], 1)
+    chex.assert_equal_shape([rc, dur, terminal, valid])
+    n = rc.shape[0]
+    term = terminal.astype(jnp.bool_)
+    ok = valid.astype(jnp.bool_)
+    # record k is used iff every earlier record is valid and non-terminal, and k itself is valid
+    before_ok = jnp.concatenate([jnp.ones((1,), jnp.bool_), (ok & ~term)[:-1]])
+    used = jnp.cumprod(before_ok.astype(jnp.int32)).astype(jnp.bool_) & ok
+    disc = jax.vmap(lambda d: transition_discount(gamma, d, discount_mode))(dur)
+    disc = jnp.where(used, disc, 1.0)
+    gammas = jnp.concatenate([jnp.ones((1,), jnp.float32), jnp.cumprod(disc)[:-1]])
+    g = jnp.sum(jnp.where(used, gammas * rc.astype(jnp.float32), 0.0))
+    n_used = jnp.maximum(jnp.sum(used.astype(jnp.int32)), 1)
+    last = n_used - 1
+    total_disc = jnp.prod(disc)
+    factor = total_disc * (1.0 - term[last].astype(jnp.float32))
+    del n
+    return g, factor, last.astype(jnp.int32)

@@ -46,5 +46,8 @@ bench: $(STAMP)
 train: $(STAMP)
 	$(PY) -m experiments.evaluate_scripted --scenario 4L-SmallEmpty --episodes 20
 
+check-dynamics: $(STAMP)
+	$(PY) -m experiments.check_dynamics
+
 clean:
 	rm -rf $(VENV) .cache .pytest_cache .ruff_cache *.egg-info

@@ -1,0 +1,125 @@
+"""The compiled program of a run: K settings × S seeds of one trainer under ``jit(vmap(vmap))``.
+
+A *backend* is a module with ``TrainConfig``, ``ALGOS``, ``SWEEPABLE`` (sweep name -> config
+key), ``make_env(scenario, env_overrides) -> (env, env_params)``,
+``build_trainer(env, env_params, learner_cfg, train_cfg) -> Trainer``,
+``hyperparams(learner_cfg, train_cfg) -> pytree`` (one setting) and
+``greedy_policy(trainer, member_runner) -> policy(key, obs, state, env)``, optionally
+``validate(learner_cfg, train_cfg, options)``. The real one is :mod:`experiments.backend`; the
+tests use :mod:`experiments.fake_trainer`. The trainer's functions act on ONE member:
+``init(key, hparams) -> runner``, ``run_chunk(runner, n) -> (runner, metrics[T])``,
+``evaluate(runner, key, n_episodes) -> metrics[E]``; this module adds the [K, S] axes.
+
+Keys: member (k, s) is initialised with ``jax.random.key(seed_s)`` (the same for every setting:
+common random numbers across settings); evaluation e of chunk c uses
+``fold_in(fold_in(key(seed_s), EVAL_SALT), c)``, so a resumed run evaluates exactly as an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import settings as st
+
+EVAL_SALT = 0x5EED
+FINAL_EVAL = 1 << 30
+
+
+class Program:
+    """Build once from a resolved config; call :meth:`compile` then the chunk/eval methods."""
+
+    def __init__(self, resolved: Mapping[str, Any], backend: Any):
+        self.resolved = resolved
+        self.backend = backend
+        configs = st.configs_of(resolved, backend)
+        self.learner_cfg, self.train_cfg = configs[0]
+        self.env, self.env_params = backend.make_env(resolved["scenario"], dict(resolved["env"]))
+        self.trainer = backend.build_trainer(
+            self.env, self.env_params, self.learner_cfg, self.train_cfg
+        )
+        hps = [backend.hyperparams(lc, tc) for lc, tc in configs]
+        self.hparams = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *hps)
+        self.seeds = list(resolved["seed_values"])
+        self.n_settings, self.n_seeds = len(configs), len(self.seeds)
+        self.keys = jnp.stack([jax.random.key(s) for s in self.seeds])
+        init = jax.vmap(jax.vmap(self.trainer.init, in_axes=(0, None)), in_axes=(None, 0))
+        self._init = jax.jit(init)
+        self._chunks: dict[int, Any] = {}
+        self._evals: dict[int, Any] = {}
+
+    # ---------------------------------------------------------------- state
+    def init(self) -> Any:
+        return self._init(self.keys, self.hparams)
+
+    def template(self) -> Any:
+        """Abstract runner (shapes/dtypes/treedef) for restoring checkpoints."""
+        return jax.eval_shape(self._init, self.keys, self.hparams)
+
+    # ---------------------------------------------------------------- compiled calls
+    def _chunk_fn(self, n: int):
+        if n not in self._chunks:
+            fn = jax.vmap(jax.vmap(lambda r: self.trainer.run_chunk(r, n)))
+            self._chunks[n] = jax.jit(fn, donate_argnums=0)
+        return self._chunks[n]
+
+    def _eval_fn(self, n: int):
+        if n not in self._evals:
+            fn = jax.vmap(jax.vmap(lambda r, k: self.trainer.evaluate(r, k, n)))
+            self._evals[n] = jax.jit(fn)
+        return self._evals[n]
+
+    def compile(self, runner: Any, n_iterations: int, eval_episodes: int) -> None:
+        """Compile the chunk and evaluation programs ahead of the loop (no state changes)."""
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), runner)
+        self._chunks[n_iterations] = self._chunk_fn(n_iterations).lower(abstract).compile()
+        keys = self.eval_keys(0)
+        self._evals[eval_episodes] = self._eval_fn(eval_episodes).lower(abstract, keys).compile()
+
+    def run_chunk(self, runner: Any, n_iterations: int) -> tuple[Any, dict[str, np.ndarray]]:
+        runner, metrics = self._chunk_fn(n_iterations)(runner)
+        metrics = jax.tree.map(np.asarray, _as_mapping(metrics))
+        return runner, metrics
+
+    def eval_keys(self, chunk: int) -> jax.Array:
+        base = jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, EVAL_SALT), chunk))
+        keys = base(self.keys)
+        return jnp.broadcast_to(keys, (self.n_settings, self.n_seeds))
+
+    def evaluate(self, runner: Any, chunk: int, n_episodes: int) -> Any:
+        out = self._eval_fn(n_episodes)(runner, self.eval_keys(chunk))
+        return jax.tree.map(np.asarray, out)
+
+    def member(self, runner: Any, k: int, s: int) -> Any:
+        return jax.tree.map(lambda x: x[k, s], runner)
+
+
+def _as_mapping(metrics: Any) -> dict[str, Any]:
+    if isinstance(metrics, Mapping):
+        return dict(metrics)
+    if hasattr(metrics, "as_dict"):
+        return dict(metrics.as_dict())
+    if hasattr(metrics, "_asdict"):
+        return dict(metrics._asdict())
+    import dataclasses
+
+    if dataclasses.is_dataclass(metrics):
+        return {f.name: getattr(metrics, f.name) for f in dataclasses.fields(metrics)}
+    return dict(vars(metrics))
+
+
+def nonfinite_members(metrics: Mapping[str, np.ndarray]) -> list[tuple[int, int, int]]:
+    """(k, s, first bad iteration in the chunk) of members whose loss went NaN/inf."""
+    if "nonfinite" in metrics:  # the trainer's own flag (loss, gradients, parameters)
+        bad = np.asarray(metrics["nonfinite"], bool)
+    else:
+        bad = ~np.isfinite(np.asarray(metrics["loss"], np.float64))
+    out = []
+    for k, s in zip(*np.nonzero(bad.any(-1)), strict=True):
+        out.append((int(k), int(s), int(np.argmax(bad[k, s]))))
+    return out

@@ -1,0 +1,382 @@
+"""Resolve the experiment configuration once: defaults < ``--config FILE`` < command-line flags.
+
+Everything is validated here, before any run directory is created or touched. A bad value
+raises :class:`ConfigError` naming the value and the allowed ones (the CLI exits with code 2).
+
+Override keys (``--set key=value``, repeatable; in a config file the ``set`` table):
+
+* ``learner.<field>`` / ``learner.<section>.<field>`` (``learner.lr=1e-3``,
+  ``learner.replay.capacity=64``): :class:`qrainbow_jax.config.LearnerConfig`;
+* ``train.<field>`` (``train.n_envs=16``): the trainer's ``TrainConfig``;
+* ``env.<name>`` (``env.cells_per_metre=24``, ``env.n_cubes=4``): ``gridworld.make`` overrides;
+* a bare name is looked up in that order and must be unambiguous (``lr=1e-3``).
+
+Sweeps (``--sweep key=v1,v2``, repeatable): the grid (Cartesian product) of the values becomes
+K hyperparameter settings, each trained with every seed in one compiled program. Only the
+trainer's vmappable keys (``backend.SWEEPABLE``) may be swept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+FORMAT = 1
+ENV_KEYS = ("cells_per_metre", "gamma_primitive", "primitive_steps_per_cell", "n_cubes")
+# Top-level options: name -> (default, help). The CLI and config files share these names.
+OPTIONS: dict[str, tuple[Any, str]] = {
+    "scenario": ("4L-SmallEmpty", "grid-world scenario (one of the paper's 16)"),
+    "algo": ("qrainbow", "algorithm preset"),
+    "seeds": (1, "number of seeds S (seed values seed, seed+1, ...)"),
+    "seed": (0, "first seed value"),
+    "steps": (200_000, "robot decisions to train per seed (per setting)"),
+    "chunk": (200, "training iterations per compiled chunk (log/checkpoint granularity)"),
+    "eval_every": (10, "evaluate every N chunks (0: only the final evaluation)"),
+    "eval_episodes": (20, "episodes per evaluation (per seed and setting)"),
+    "checkpoint_every": (5, "save a checkpoint every N chunks (and at the end)"),
+    "keep_checkpoints": (2, "complete checkpoints kept on disk (>= 2 keeps a fallback)"),
+}
+INT_OPTIONS = {
+    # name: minimum
+    "seeds": 1,
+    "seed": 0,
+    "steps": 1,
+    "chunk": 1,
+    "eval_every": 0,
+    "eval_episodes": 1,
+    "checkpoint_every": 1,
+    "keep_checkpoints": 1,
+}
+
+
+class ConfigError(ValueError):
+    """A bad option value; the message names it and the allowed values."""
+
+
+def parse_scalar(text: str, current: Any, key: str) -> Any:
+    """Parse ``text`` to the type of ``current`` (bool, int, float, tuple of ints, str)."""
+    t = str(text).strip()
+    try:
+        if isinstance(current, bool):
+            low = t.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError("expected true/false")
+        if isinstance(current, int):
+            f = float(t)
+            if not f.is_integer():
+                raise ValueError("expected an integer")
+            return int(f)
+        if isinstance(current, float):
+            value = float(t)
+            if not math.isfinite(value):
+                raise ValueError("expected a finite number")
+            return value
+        if isinstance(current, tuple):
+            return tuple(int(x) for x in t.strip("()[] ").split(",") if x.strip())
+    except ValueError as e:
+        kind = type(current).__name__
+        raise ConfigError(f"malformed value {key}={text!r}: {e} (the field is a {kind})") from None
+    return t
+
+
+def _int_option(name: str, value: Any) -> int:
+    lo = INT_OPTIONS[name]
+    flag = "--" + name.replace("_", "-")
+    if isinstance(value, bool) or not isinstance(value, int | str):
+        raise ConfigError(f"{flag}={value!r} must be an integer >= {lo}")
+    try:
+        v = int(value)
+    except ValueError:
+        raise ConfigError(f"{flag}={value!r} must be an integer >= {lo}") from None
+    if v < lo:
+        raise ConfigError(f"{flag}={v} must be an integer >= {lo}")
+    return v
+
+
+def load_config_file(path: Path) -> dict[str, Any]:
+    """A JSON or TOML file with the option names, plus ``set`` and ``sweep`` tables."""
+    if not path.is_file():
+        raise ConfigError(f"--config {str(path)!r}: no such file")
+    text = path.read_text()
+    try:
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"--config {str(path)!r}: cannot parse ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config {str(path)!r}: top level must be a table/object")
+    allowed = set(OPTIONS) | {"set", "sweep"}
+    bad = sorted(set(data) - allowed)
+    if bad:
+        raise ConfigError(f"--config {str(path)!r}: unknown keys {bad}; allowed: {sorted(allowed)}")
+    for name in ("set", "sweep"):
+        if not isinstance(data.get(name, {}), dict):
+            raise ConfigError(f"--config {str(path)!r}: {name!r} must be a table of key = value")
+    return data
+
+
+def _lookup(key: str, learner: Any, train: Any, backend: Any) -> tuple[str, str]:
+    """(section, field) of an override key; section in learner/train/env."""
+    from qrainbow_jax import config as qc
+
+    learner_keys = _learner_keys(learner, qc)
+    owned = getattr(backend, "CLI_OWNED", {})
+    for name, option in owned.items():
+        if key in (name, f"train.{name}"):
+            flag = "--" + option.replace("_", "-")
+            raise ConfigError(f"{key!r} is set by {flag}; use {flag} instead of --set")
+    t_keys = train_keys(backend)
+    if "." in key and key in learner_keys:  # "replay.capacity": a learner section
+        return "learner", key
+    if "." in key:
+        section, rest = key.split(".", 1)
+        ok = {
+            "learner": rest in learner_keys,
+            "train": rest in t_keys,
+            "env": rest in ENV_KEYS,
+        }
+        if section not in ok:
+            raise ConfigError(
+                f"unknown key {key!r}: sections are learner., train., env. (or a bare field name)"
+            )
+        if not ok[section]:
+            allowed = {
+                "learner": sorted(learner_keys),
+                "train": sorted(t_keys),
+                "env": list(ENV_KEYS),
+            }[section]
+            raise ConfigError(f"unknown key {key!r}; {section} keys: {', '.join(allowed)}")
+        return section, rest
+    owners = [
+        s
+        for s, keys in (("learner", learner_keys), ("train", t_keys), ("env", set(ENV_KEYS)))
+        if key in keys
+    ]
+    if len(owners) == 1:
+        return owners[0], key
+    if not owners:
+        raise ConfigError(
+            f"unknown key {key!r}; learner keys: {', '.join(sorted(learner_keys))}; "
+            f"train keys: {', '.join(sorted(t_keys))}; env keys: {', '.join(ENV_KEYS)}"
+        )
+    raise ConfigError(f"ambiguous key {key!r}: prefix it with one of {[o + '.' for o in owners]}")
+
+
+def _learner_keys(learner: Any, qc: Any) -> set[str]:
+    keys = set()
+    for f in dataclasses.fields(learner):
+        value = getattr(learner, f.name)
+        if dataclasses.is_dataclass(value):
+            keys |= {f"{f.name}.{g.name}" for g in dataclasses.fields(value)}
+            keys |= {g.name for g in dataclasses.fields(value)} - {
+                h.name for h in dataclasses.fields(learner)
+            }
+        else:
+            keys.add(f.name)
+    return keys
+
+
+def _learner_current(learner: Any, field: str) -> Any:
+    if "." in field:
+        section, name = field.split(".", 1)
+        return getattr(getattr(learner, section), name)
+    if hasattr(learner, field):
+        return getattr(learner, field)
+    for f in dataclasses.fields(learner):
+        sub = getattr(learner, f.name)
+        if dataclasses.is_dataclass(sub) and hasattr(sub, field):
+            return getattr(sub, field)
+    raise KeyError(field)
+
+
+def _train_current(train: Any, field: str) -> Any:
+    """Current value of a TrainConfig field; for ``None`` defaults a typed stand-in."""
+    value = getattr(train, field)
+    if value is not None:
+        return value
+    hint = str({f.name: f.type for f in dataclasses.fields(train)}[field])
+    return 0.0 if "float" in hint else 0 if "int" in hint else ""
+
+
+def _parse_train(raw: Any, train: Any, field: str, key: str) -> Any:
+    current = getattr(train, field)
+    if current is None and str(raw).strip().lower() in ("none", "null"):
+        return None
+    return parse_scalar(raw, _train_current(train, field), key)
+
+
+def train_keys(backend: Any) -> set[str]:
+    return set(backend.TRAIN_FIELDS) - set(getattr(backend, "CLI_OWNED", {}))
+
+
+def apply_overrides(
+    algo: str, overrides: Mapping[str, Any], backend: Any, owned: Mapping[str, Any] | None = None
+) -> tuple[Any, Any, dict[str, Any]]:
+    """(LearnerConfig, TrainConfig, env overrides) for the preset ``algo`` with ``overrides``.
+
+    Values may be strings (parsed to the field's type) or already typed (config files).
+    ``owned`` are the TrainConfig fields the CLI sets from its own options (``--steps`` ->
+    ``total_decisions``, ``--chunk`` -> ``chunk_iterations``).
+    """
+    from qrainbow_jax import config as qc
+
+    owned = dict(owned or {})
+    try:
+        learner = backend.base_learner(algo)
+        train = backend.make_train(learner, owned)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+    env: dict[str, Any] = {}
+    env_defaults = {"cells_per_metre": 24, "gamma_primitive": 0.95}
+    env_defaults |= {"primitive_steps_per_cell": 1, "n_cubes": 1}
+    learner_set: dict[str, Any] = {}
+    train_set: dict[str, Any] = {}
+    for key, raw in overrides.items():
+        section, field = _lookup(key, learner, train, backend)
+        if section == "learner":
+            learner_set[field] = parse_scalar(raw, _learner_current(learner, field), key)
+        elif section == "train":
+            train_set[field] = _parse_train(raw, train, field, key)
+        else:
+            env[field] = parse_scalar(raw, env_defaults[field], key)
+    try:
+        if learner_set:
+            learner = qc._apply(learner, learner_set)  # noqa: SLF001 - typed values, validated
+        train = backend.make_train(learner, {**owned, **train_set})
+    except (ValueError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+    return learner, train, env
+
+
+def sweep_settings(sweep: Mapping[str, Any], backend: Any) -> list[dict[str, str]]:
+    """The grid of sweep values: a list of K ``{key: value}`` dicts (K = 1 without a sweep)."""
+    allowed = dict(backend.SWEEPABLE)
+    names, values = [], []
+    for key, vals in sweep.items():
+        full = allowed.get(key) or (key if key in allowed.values() else None)
+        if full is None:
+            raise ConfigError(
+                f"--sweep {key!r} is not a vmappable hyperparameter; allowed: "
+                f"{', '.join(sorted(allowed))} (structural settings cannot be swept: "
+                "run them separately)"
+            )
+        if isinstance(vals, str):
+            vals = [v for v in vals.split(",") if v.strip()]
+        if not isinstance(vals, list | tuple) or not vals:
+            raise ConfigError(f"--sweep {key}= needs a comma-separated list of values")
+        names.append(full)
+        values.append([str(v) for v in vals])
+    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*values)]
+
+
+def parse_assignments(items: Sequence[str], flag: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items:
+        if "=" not in item or not item.split("=", 1)[0].strip():
+            raise ConfigError(f"{flag} {item!r} must look like key=value")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+def resolve(
+    cli: Mapping[str, Any], file_data: Mapping[str, Any] | None, backend: Any
+) -> dict[str, Any]:
+    """The resolved, validated configuration as a JSON-ready dict.
+
+    Args:
+      cli: options given on the command line (None = not given), plus ``set``/``sweep`` dicts.
+      file_data: the parsed ``--config`` file or None.
+      backend: the trainer module (``TrainConfig``, ``SWEEPABLE``, ``ALGOS``).
+    """
+    file_data = dict(file_data or {})
+    out: dict[str, Any] = {"format": FORMAT}
+    for name, (default, _) in OPTIONS.items():
+        value = cli.get(name)
+        if value is None:
+            value = file_data.get(name, default)
+        out[name] = value
+    for name in INT_OPTIONS:
+        out[name] = _int_option(name, out[name])
+    from gridworld import SCENARIOS
+
+    if out["scenario"] not in SCENARIOS:
+        raise ConfigError(
+            f"unknown --scenario {out['scenario']!r}; allowed: {', '.join(SCENARIOS)}"
+        )
+    algos = tuple(backend.ALGOS)
+    if out["algo"] not in algos:
+        raise ConfigError(f"unknown --algo {out['algo']!r}; allowed: {', '.join(algos)}")
+    overrides = {str(k): v for k, v in dict(file_data.get("set", {})).items()}
+    overrides.update(cli.get("set") or {})
+    sweep = {str(k): v for k, v in dict(file_data.get("sweep", {})).items()}
+    sweep.update(cli.get("sweep") or {})
+    settings = sweep_settings(sweep, backend)
+    for key in settings[0]:
+        if key in overrides or key.split(".", 1)[-1] in overrides:
+            raise ConfigError(f"{key!r} is both set (--set) and swept (--sweep); pick one")
+    owned = owned_fields(out, backend)
+    learner, train, env = apply_overrides(out["algo"], overrides, backend, owned)
+    resolved_settings = []
+    for setting in settings:
+        l_k, t_k, _ = apply_overrides(out["algo"], {**overrides, **setting}, backend, owned)
+        resolved_settings.append(
+            {key: _setting_value(key, l_k, t_k) for key in setting} if setting else {}
+        )
+    validate = getattr(backend, "validate", None)
+    if validate is not None:
+        try:
+            validate(learner, train, out)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    out["seed_values"] = [out["seed"] + i for i in range(out["seeds"])]
+    out["set"] = {k: v for k, v in overrides.items()}
+    out["sweep"] = {
+        k: list(v) if not isinstance(v, str) else v.split(",") for k, v in sweep.items()
+    }
+    out["settings"] = resolved_settings
+    out["env"] = env
+    out["learner"] = dataclasses.asdict(learner)
+    out["train"] = {k: v for k, v in dataclasses.asdict(train).items() if k != "learner"}
+    return out
+
+
+def owned_fields(options: Mapping[str, Any], backend: Any) -> dict[str, Any]:
+    """TrainConfig fields set from CLI options (``total_decisions`` = ``--steps``, ...)."""
+    return {f: options[o] for f, o in getattr(backend, "CLI_OWNED", {}).items()}
+
+
+def _setting_value(key: str, learner: Any, train: Any) -> Any:
+    section, field = key.split(".", 1)
+    if section == "train":
+        return getattr(train, field)
+    return _learner_current(learner, field)
+
+
+def configs_of(resolved: Mapping[str, Any], backend: Any) -> list[tuple[Any, Any]]:
+    """(LearnerConfig, TrainConfig) of every setting k of a resolved configuration."""
+    out = []
+    for setting in resolved["settings"] or [{}]:
+        learner, train, _ = apply_overrides(
+            resolved["algo"],
+            {**resolved["set"], **{k: str(v) for k, v in setting.items()}},
+            backend,
+            owned_fields(resolved, backend),
+        )
+        out.append((learner, train))
+    return out
+
+
+def setting_label(setting: Mapping[str, Any]) -> str:
+    """``lr=0.001,gamma=0.99`` (empty dict: ``default``)."""
+    if not setting:
+        return "default"
+    return ",".join(f"{k.split('.', 1)[-1]}={v}" for k, v in setting.items())

@@ -1,0 +1,195 @@
+"""The experiment CLI: --help, bad values (exit 2, nothing touched), overwrite rules, outputs.
+
+Runs ``experiments.train.main`` in-process against :mod:`experiments.fake_trainer` (a tiny
+trainer with the real backend API), so these tests check the host side only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from experiments import fake_trainer
+from experiments import train as cli
+
+TINY = ["--steps", "60", "--chunk", "4", "--eval-episodes", "3", "--no-progress"]
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture
+def existing_run(tmp_path: Path) -> Path:
+    root = tmp_path / "run"
+    (root / "metrics").mkdir(parents=True)
+    (root / "config.json").write_text('{"precious": true}\n')
+    (root / "metrics" / "seed0.jsonl").write_text('{"chunk": 1}\n')
+    return root
+
+
+def test_help_lists_every_option(capsys):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    flags = [a for action in cli.build_parser()._actions for a in action.option_strings]
+    for flag in flags:
+        assert flag in out
+    wanted = "--scenario --algo --seeds --steps --set --sweep --config --out --resume --overwrite"
+    for flag in (wanted + " --eval-episodes --eval-every --chunk --checkpoint-every").split():
+        assert flag in out
+    flat = " ".join(out.split())
+    assert "(default: 4L-SmallEmpty)" in flat and "(default: 200000)" in flat
+    assert "2L2T-LargeDoors" in flat and "qrainbow" in flat
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--scenario", "4L-Nowhere"], ["4L-Nowhere", "4L-SmallEmpty", "2L2T-LargeDoors"]),
+        (["--algo", "qmax"], ["qmax", "qrainbow", "vdn", "iql"]),
+        (["--steps", "-5"], ["--steps=-5", ">= 1"]),
+        (["--steps", "lots"], ["lots"]),
+        (["--seeds", "0"], ["--seeds=0"]),
+        (["--set", "learner.nope=1"], ["learner.nope", "lr"]),
+        (["--set", "bogus=1"], ["bogus", "n_envs"]),
+        (["--set", "learner.lr=fast"], ["learner.lr='fast'", "float"]),
+        (["--set", "learner.lr=-1"], ["lr=-1.0"]),
+        (["--set", "train.n_envs=2.5"], ["train.n_envs='2.5'", "int"]),
+        (["--set", "novalue"], ["novalue", "key=value"]),
+        (["--sweep", "double_q=true,false"], ["double_q", "vmappable", "lr"]),
+        (["--sweep", "lr=0.1,oops"], ["oops"]),
+        (["--config", "/nonexistent/cfg.toml"], ["/nonexistent/cfg.toml"]),
+    ],
+)
+def test_bad_values_exit_2_and_touch_nothing(existing_run, capsys, args, named):
+    before = tree_digest(existing_run)
+    rc = cli.main([*TINY, "--out", str(existing_run), "--overwrite", *args], backend=fake_trainer)
+    err = capsys.readouterr().err
+    assert rc == 2
+    for text in named:
+        assert text in err, (text, err)
+    assert tree_digest(existing_run) == before
+
+
+def test_refuses_to_overwrite_without_flag(existing_run, capsys):
+    before = tree_digest(existing_run)
+    assert cli.main(["--out", str(existing_run), *TINY], backend=fake_trainer) == 2
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and "--resume" in err
+    assert tree_digest(existing_run) == before
+
+
+def test_refuses_to_overwrite_a_non_run_directory(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    rc = cli.main(["--out", str(tmp_path), "--overwrite", *TINY], backend=fake_trainer)
+    assert rc == 2 and "does not look like a run directory" in capsys.readouterr().err
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_resume_refuses_config_changes(existing_run, capsys):
+    before = tree_digest(existing_run)
+    rc = cli.main(["--resume", str(existing_run), "--algo", "vdn"], backend=fake_trainer)
+    assert rc == 2 and "--algo" in capsys.readouterr().err
+    assert tree_digest(existing_run) == before
+    rc = cli.main(["--resume", str(existing_run / "metrics")], backend=fake_trainer)
+    assert rc == 2 and "not a run directory" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def fake_run(tmp_path_factory) -> tuple[Path, str]:
+    root = tmp_path_factory.mktemp("fake") / "run"
+    args = ["--out", str(root), "--seeds", "2", "--eval-every", "2", *TINY]
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert cli.main([*args, "--set", "train.n_envs=3"], backend=fake_trainer) == 0
+    return root, buf.getvalue()
+
+
+def test_run_writes_the_run_directory(fake_run):
+    root, out = fake_run
+    assert f"results in {root}" in out and "pooled" in out
+    cfg = json.loads((root / "config.json").read_text())
+    assert cfg["seed_values"] == [0, 1] and cfg["train"]["n_envs"] == 3
+    assert cfg["versions"]["jax"] and cfg["learner"]["mixer"]["kind"] == "qatten"
+    rows = [json.loads(x) for x in (root / "metrics" / "seed1.jsonl").read_text().splitlines()]
+    assert [r["chunk"] for r in rows] == list(range(1, len(rows) + 1))
+    assert rows[-1]["decisions"] >= 60 and rows[-2]["decisions"] < 60
+    for col in ("decisions", "episodes", "time_cost", "cubes", "collisions", "return", "loss",
+                "steps_per_s"):  # fmt: skip
+        assert col in rows[0]
+    evals = [json.loads(x) for x in (root / "metrics" / "eval.jsonl").read_text().splitlines()]
+    assert {e["seed"] for e in evals} == {0, 1} and "time_cost_std" in evals[0]
+    final = json.loads((root / "final_eval.json").read_text())
+    assert [p["seed"] for p in final["pooled"]] == ["pooled"] and len(final["members"]) == 2
+    md = (root / "final_eval.md").read_text()
+    assert "time cost (s)" in md and "robot collisions" in md and "cubes delivered" in md
+    assert list((root / "tb" / "seed0").glob("events.out.tfevents.*"))
+    assert (root / "curves" / "return.png").stat().st_size > 1000
+    steps = sorted(p.name for p in (root / "checkpoints").iterdir())
+    assert steps[-1].startswith("chunk_") and (root / "checkpoints" / steps[-1] / "MANIFEST.json")
+    assert json.loads((root / "status.json").read_text())["state"] == "finished"
+
+
+def test_sweep_and_config_file(tmp_path):
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(
+        'algo = "vdn"\nseeds = 2\nsteps = 30\nchunk = 4\neval_every = 0\neval_episodes = 2\n'
+        '[set]\n"train.n_envs" = 2\n[sweep]\nlr = [0.1, 0.01]\n'
+    )
+    root = tmp_path / "run"
+    argv = ["--config", str(cfg), "--out", str(root), "--steps", "40", "--no-progress"]
+    assert cli.main(argv, backend=fake_trainer) == 0
+    resolved = json.loads((root / "config.json").read_text())
+    assert resolved["algo"] == "vdn" and resolved["steps"] == 40  # the flag beats the file
+    assert resolved["settings"] == [{"learner.lr": 0.1}, {"learner.lr": 0.01}]
+    names = sorted(p.stem for p in (root / "metrics").glob("k*_seed*.jsonl"))
+    assert names == ["k0_seed0", "k0_seed1", "k1_seed0", "k1_seed1"]
+    final = json.loads((root / "final_eval.json").read_text())
+    assert len(final["pooled"]) == 2 and len(final["members"]) == 4
+
+
+def test_example_configs_resolve():
+    from experiments import settings as st
+
+    files = sorted((Path(__file__).parents[1] / "experiments" / "configs").glob("*.*"))
+    assert files
+    for f in files:
+        data = st.load_config_file(f)
+        st.sweep_settings(data.get("sweep", {}), fake_trainer)
+        assert set(data) <= set(st.OPTIONS) | {"set", "sweep"}
+
+
+def test_evaluate_cli(fake_run, tmp_path, capsys):
+    from experiments import evaluate
+
+    root = tmp_path / "run"
+    shutil.copytree(fake_run[0], root)
+    before = tree_digest(root)
+    assert evaluate.main([str(root), "--sim", "pymunk"], backend=fake_trainer) == 2
+    err = capsys.readouterr().err
+    assert "--sim pymunk is not available yet" in err and "grid" in err
+    assert evaluate.main([str(root), "--sim", "bullet"], backend=fake_trainer) == 2
+    assert "'bullet'" in capsys.readouterr().err
+    assert evaluate.main([str(root), "--episodes", "0"], backend=fake_trainer) == 2
+    assert "--episodes=0" in capsys.readouterr().err
+    assert evaluate.main([str(root / "metrics")], backend=fake_trainer) == 2
+    assert tree_digest(root) == before
+    assert evaluate.main([str(root), "--episodes", "4"], backend=fake_trainer) == 0
+    latest = sorted((root / "checkpoints").glob("chunk_*"))[-1].name
+    res = json.loads((root / "eval" / latest / "results.json").read_text())
+    assert res["chunk"] == int(latest.split("_")[1]) and res["members"][0]["episodes"] == 4
+    assert "pooled" in (root / "eval" / latest / "table.md").read_text()
+    assert evaluate.main([str(root)], backend=fake_trainer) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert evaluate.main([str(root), "--overwrite"], backend=fake_trainer) == 0

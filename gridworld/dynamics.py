@@ -74,8 +74,8 @@ def _trace(
     path0 = jnp.zeros((n_slots, 2), jnp.int32).at[0].set(start)
     cost0 = jnp.zeros((n_slots,), jnp.int32)
 
-    def body(k, carry):
-        cur, h, done, length, path, cost = carry
+    def body(carry):
+        k, cur, h, done, length, path, cost = carry
         nb = cur[None, :] + DELTAS
         d_nb = jnp.where(in_room(st, nb), row[flat(st, nb)], C.UNREACHABLE)
         d_cur = row[flat(st, cur)]
@@ -85,10 +85,17 @@ def _trace(
         cur = jnp.where(ok, nb[best], cur)
         path = path.at[k + 1].set(cur)
         cost = cost.at[k + 1].set(cost[k] + jnp.where(ok, STEP_COST[best], 0))
-        return cur, jnp.where(ok, best, h), done | ~ok, length + ok, path, cost
+        return k + 1, cur, jnp.where(ok, best, h), done | ~ok, length + ok, path, cost
 
-    init = (start, head, jnp.array(False), jnp.int32(0), path0, cost0)
-    _, _, _, length, path, cost = jax.lax.fori_loop(0, n_slots - 1, body, init)
+    def cond(carry):
+        return (carry[0] < n_slots - 1) & ~carry[3]
+
+    init = (jnp.int32(0), start, head, jnp.array(False), jnp.int32(0), path0, cost0)
+    _, _, _, _, length, path, cost = jax.lax.while_loop(cond, body, init)
+    # stops after the last cell: slots beyond repeat it (as a full-length walk would)
+    beyond = jnp.arange(n_slots) > length
+    path = jnp.where(beyond[:, None], path[length], path)
+    cost = jnp.where(beyond, cost[length], cost)
     return path, cost, length
 
 
@@ -206,14 +213,19 @@ def _robot_conflicts(st: EnvStatic, pos: jax.Array, new: jax.Array, mv: jax.Arra
     of another robot's (resolved) position stay put; repeated until stable."""
     n = st.n_robots
     eye = jnp.eye(n, dtype=bool)
-    hit = jnp.zeros((n,), bool)
-    for _ in range(n):
+
+    def body(c):
+        k, mv, hit, _ = c
         cand = jnp.where(mv[:, None], new, pos)
         d2 = jnp.sum((cand[:, None] - cand[None]) ** 2, axis=-1)
         d2_old = jnp.sum((pos[:, None] - cand[None]) ** 2, axis=-1)
         close = (d2 < st.collide2) & (d2 < d2_old) & ~eye
         h = mv & close.any(axis=1)
-        hit, mv = hit | h, mv & ~h
+        return k + 1, mv & ~h, hit | h, h.any()
+
+    # n passes at most; a pass that stops nobody leaves the next ones unchanged (early exit)
+    init = (jnp.int32(0), mv, jnp.zeros((n,), bool), jnp.array(True))
+    _, mv, hit, _ = jax.lax.while_loop(lambda c: (c[0] < n) & c[3], body, init)
     return mv, hit
 
 
@@ -263,8 +275,8 @@ def push_cubes(st: EnvStatic, params: EnvParams, state: State, moved: jax.Array)
     lead = leading_cell(st, state, state.pos, state.head)
     ks = jnp.arange(4)
     free = state.cube_status == C.CUBE_FREE
-    cube_pos = state.cube_pos
-    for i in range(st.n_robots):
+
+    def body(i, cube_pos):
         d = DELTAS[state.head[i]]
         cells = lead[i][None, :] + ks[:, None] * d[None, :]  # [4, 2]
         match = jnp.all(cube_pos[None] == cells[:, None], axis=-1) & free[None]  # [4, M]
@@ -272,7 +284,15 @@ def push_cubes(st: EnvStatic, params: EnvParams, state: State, moved: jax.Array)
         beyond = lead[i] + jnp.minimum(run, 3) * d
         ok = (run < 4) & ~blocked_cell(st, params, state.variant, beyond)
         go = (match & (ks < run)[:, None]).any(axis=0) & moved[i] & ok
-        cube_pos = cube_pos + jnp.where(go[:, None], d[None, :], 0)
+        return cube_pos + jnp.where(go[:, None], d[None, :], 0)
+
+    # sequential over robots (each sees the previous pushes); skipped when nobody moved
+    cube_pos = jax.lax.cond(
+        moved.any(),
+        lambda c: jax.lax.fori_loop(0, st.n_robots, body, c),
+        lambda c: c,
+        state.cube_pos,
+    )
     return state.replace(cube_pos=cube_pos)
 
 

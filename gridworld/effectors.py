@@ -66,13 +66,19 @@ def end_effectors(st, params, state, normal, drop_now, fire, pick):
     credit = (tid == C.LIFTING) & carrying & normal
     rew = jnp.where(credit, C.PARTIAL_SCALE * (state.carry_ref - now), 0.0)
     ref = jnp.where(credit, now, state.carry_ref)
-    found_d, drop_cell = _first_free(st, params, state, *_drop_cells(st, state), held)
+    types = set(st.type_id.tolist())  # static: skip the searches of absent robot types
+    no_cell = (jnp.zeros((n,), bool), state.pos)
+    found_d, drop_cell = no_cell
+    if C.LIFTING in types:
+        found_d, drop_cell = _first_free(st, params, state, *_drop_cells(st, state), held)
     drop = (tid == C.LIFTING) & carrying & drop_now & found_d
     lift = (tid == C.LIFTING) & ~carrying & fire
     lift_cell = state.pos + D.step_delta(
         st, jnp.asarray(st.carry_k)[jnp.arange(n), state.head], state.head
     )
-    found_t, land = _first_free(st, params, state, *_throw_cells(st, state), pick)
+    found_t, land = no_cell
+    if C.THROWING in types:
+        found_t, land = _first_free(st, params, state, *_throw_cells(st, state), pick)
     throw = (tid == C.THROWING) & fire & found_t
     rescue = (tid == C.RESCUE) & fire
     cell = jnp.where(drop[:, None], drop_cell, jnp.where(lift[:, None], lift_cell, land))
@@ -129,6 +135,8 @@ def finish_robots(st, params, state, hit_rob, hit_obs, blocked):
 
 def _push_progress(st, params, before: State, after: State) -> jax.Array:
     """f32[N]: shaped progress of pushed cubes, credited to the nearest robot if it pushes."""
+    if C.PUSHING not in set(st.type_id.tolist()):  # static: nobody is credited
+        return jnp.zeros((st.n_robots,), jnp.float32)
     tid = jnp.asarray(st.type_id)
     moved = jnp.any(after.cube_pos != before.cube_pos, axis=-1)
     moved = moved & (before.cube_status == C.CUBE_FREE)

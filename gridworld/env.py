@@ -157,6 +157,7 @@ class GridWorld:
         self.name = name
         self.default_params = build_params(self.static, radii, variants, gamma_primitive)
         self._inv_crop = np.asarray(self.default_params.inv_crop)
+        self._observe_new_jit = jax.jit(self.observe_new)  # place(): one program, not eager ops
 
     # ----- static structure -------------------------------------------------------------
     @property
@@ -219,15 +220,32 @@ class GridWorld:
         cube_pos[: len(cubes)] = cubes
         status = np.where(np.arange(m) < len(cubes), C.CUBE_FREE, C.CUBE_DONE)
         state = G.place_state(self.static, variant, pos, head, cube_pos, status)
-        return self.observe_new(params, state)
+        return self._observe_new_jit(params, state)
 
     def step(self, key: jax.Array, state: State, actions: jax.Array, params: EnvParams):
         """Store the deciding robots' actions, run primitive steps until a macro-action ends or
         the episode ends, observe, auto-reset. Returns (obs, state, reward f32[N],
-        terminated bool[], truncated bool[], info)."""
+        terminated bool[], truncated bool[], info).
+
+        The reset is a ``lax.cond``: un-vmapped it is only built when the episode ends; under
+        ``vmap`` both branches run for every env (use ``batched_step`` for batches)."""
         k_plan, k_reset = jax.random.split(key)
+        obs, state, reward, terminated, truncated, info = self.step_env(
+            k_plan, state, actions, params
+        )
+        info["final_observation"] = obs
+        obs, state = jax.lax.cond(
+            terminated | truncated,
+            lambda: self.reset(k_reset, params),
+            lambda: (obs, state),
+        )
+        return obs, state, reward, terminated, truncated, info
+
+    def step_env(self, key: jax.Array, state: State, actions: jax.Array, params: EnvParams):
+        """``step`` without the auto-reset (``key`` draws the throws): the returned state is the
+        ended episode's when terminated | truncated; ``info`` has no ``final_observation``."""
         st = self.static
-        state = D.plan(st, params, state, actions, k_plan)
+        state = D.plan(st, params, state, actions, key)
         state, ended, team_r, team_rd, dur, delivered = _run_until_decision(st, params, state)
         terminated = jnp.all(state.cube_status == C.CUBE_DONE)
         inactivity = jnp.where(delivered > 0, 0, state.inactivity)
@@ -244,11 +262,11 @@ class GridWorld:
         state = O.update_memory(st, params, state)
         obs = O.observe(st, params, state)
         info = self._info(state, team_r, team_rd, dur, ended)
-        info["final_observation"] = obs
-        obs_r, state_r = self.reset(k_reset, params)
-        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_r, state)
-        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_r, obs)
         return obs, state, reward, terminated, truncated, info
+
+    def step_batch(self, key, states, actions, params, n_reset=None):
+        """``batched_step(self, key, states, actions, params, n_reset)``."""
+        return batched_step(self, key, states, actions, params, n_reset)
 
     def _info(self, state: State, team_r, team_rd, dur, ended) -> dict[str, jax.Array]:
         q = jnp.float32(self.static.sim_per_primitive)
@@ -308,6 +326,55 @@ def _run_until_decision(st: EnvStatic, params: EnvParams, state: State):
     )
     s, ended, tr, trd, _, dur, dl = jax.lax.while_loop(cond, body, init)
     return state.replace(**s), ended, tr, trd, dur, dl
+
+
+def default_n_reset(n_envs: int) -> int:
+    """Reset candidates per batched step: ceil(n_envs / 32), at least 1 (see ``batched_step``)."""
+    return max(1, -(-n_envs // 32))
+
+
+def batched_step(
+    env: GridWorld,
+    key: jax.Array,
+    states: State,
+    actions: jax.Array,
+    params: EnvParams,
+    n_reset: int | None = None,
+):
+    """Optimistic-reset step of a batch of B envs: ``vmap(env.step_env)`` plus only ``n_reset``
+    fresh episodes (random state and first observation) per call, handed to the envs whose
+    episode ended in order of their rank among the ended envs (rank r gets candidate
+    r mod n_reset).
+
+    ``key``: one key (split into the B step keys and the n_reset reset keys); ``states``: State
+    with a leading [B] axis; ``actions`` i32[B, N]. Returns what ``vmap(env.step)`` returns
+    (obs, states, reward f32[B, N], terminated bool[B], truncated bool[B], info with
+    ``final_observation``, the pre-reset Observation [B, ...]). Each env's episode sequence is
+    the same in distribution as with ``env.step``, except that when more than ``n_reset`` envs
+    end in one call, some of them start the SAME fresh episode (identical initial state; they
+    diverge from their first step since every env draws its own keys). With the default
+    ``default_n_reset(B)`` = ceil(B/32) and episodes of hundreds of steps this is rare."""
+    n_envs = actions.shape[0]
+    n_reset = default_n_reset(n_envs) if n_reset is None else int(n_reset)
+    k_step, k_reset = jax.random.split(key)
+    step = jax.vmap(env.step_env, in_axes=(0, 0, 0, None))
+    obs, states, reward, term, trunc, info = step(
+        jax.random.split(k_step, n_envs), states, actions, params
+    )
+    info["final_observation"] = obs
+    obs_r, states_r = jax.vmap(env.reset, in_axes=(0, None))(
+        jax.random.split(k_reset, n_reset), params
+    )
+    done = term | trunc
+    slot = (jnp.cumsum(done.astype(jnp.int32)) - 1) % n_reset
+
+    def assign(fresh, old):
+        m = done.reshape(done.shape + (1,) * (old.ndim - 1))
+        return jnp.where(m, fresh[slot], old)
+
+    states = jax.tree.map(assign, states_r, states)
+    obs = jax.tree.map(assign, obs_r, obs)
+    return obs, states, reward, term, trunc, info
 
 
 def cell_to_action(env: GridWorld, state: State, robot, cell_rc, channel) -> jax.Array:

@@ -74,22 +74,24 @@ def random_state(st: EnvStatic, params: EnvParams, key: jax.Array) -> State:
     variant = jax.random.randint(k_var, (), 0, st.n_variants)
     rr, cc = jnp.divmod(jnp.arange(st.n_cells), st.cols)
     sep2 = (SPAWN_SEPARATION * st.cells_per_metre) ** 2
-    taken = jnp.zeros((st.n_cells,), bool)
-    near_robot = jnp.zeros((st.n_cells,), bool)
-    pos = []
     u = jax.random.uniform(k_rob[0], (st.n_robots,))
-    for i in range(st.n_robots):
-        ok = params.robot_spawn[int(st.cls[i]), variant] & ~taken
-        idx = _kth_true(ok, u[i])
+    cls = jnp.asarray(st.cls)
+    reach2 = (1 + int(st.front_k.max())) ** 2
+
+    def place_robot(i, c):
+        taken, near_robot, pos = c
+        idx = _kth_true(params.robot_spawn[cls[i], variant] & ~taken, u[i])
         r, c = idx // st.cols, idx % st.cols
         d2 = (rr - r) ** 2 + (cc - c) ** 2
-        taken = taken | (d2 < sep2)
-        near_robot = near_robot | (d2 <= (1 + int(st.front_k.max())) ** 2)
-        pos.append(jnp.stack([r, c]))
+        return taken | (d2 < sep2), near_robot | (d2 <= reach2), pos.at[i].set(jnp.stack([r, c]))
+
+    z = jnp.zeros((st.n_cells,), bool)
+    init = (z, z, jnp.zeros((st.n_robots, 2), jnp.int32))
+    _, near_robot, pos = jax.lax.fori_loop(0, st.n_robots, place_robot, init)
     head = jax.random.randint(k_head, (st.n_robots,), 0, 8)
     ok = params.cube_spawn[variant] & ~near_robot
     score = jax.random.uniform(k_cube, (st.n_cells,)) + jnp.where(ok, 1.0, -jnp.inf)
     top, idx = jax.lax.top_k(score, st.n_cubes)
     cube_pos = jnp.stack([idx // st.cols, idx % st.cols], axis=-1)
     status = jnp.where(jnp.isfinite(top), C.CUBE_FREE, C.CUBE_DONE)
-    return place_state(st, variant, jnp.stack(pos), head, cube_pos, status)
+    return place_state(st, variant, pos, head, cube_pos, status)

@@ -102,34 +102,42 @@ def _self_distance(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
     return jnp.where(ok, metres, top)
 
 
+def _others_max(ramps: jax.Array) -> jax.Array:
+    """f32[N, n] per robot the maximum of the OTHER robots' rows of ramps f32[N, n] (>= 0),
+    as the larger of an exclusive prefix and suffix running maximum (no [N, N, n] array)."""
+    zero = jnp.zeros_like(ramps[:1])
+    pre = jnp.concatenate([zero, jax.lax.cummax(ramps, axis=0)[:-1]], axis=0)
+    suf = jnp.concatenate([jax.lax.cummax(ramps, axis=0, reverse=True)[1:], zero], axis=0)
+    return jnp.maximum(pre, suf)
+
+
 def local_maps(st, params, state, robot_code, robot_value, self_dist, ramps) -> jax.Array:
     """f32[N, S, S, C] egocentric robot-up crops of every robot's channels.
 
-    The channels are first stacked per robot in world frame ([N, n + 1, C], the extra row is
-    "outside the room"), then cropped with one row gather per pixel."""
+    The channels are stacked per robot in world frame, channel-major ([N, C, n]; reductions
+    over pixels are several times faster on contiguous rows on CPU), then cropped with one
+    gather at the clipped cells; pixels outside the room get each channel's "outside" value."""
     n, s = st.n_robots, st.map_size
-    others = jnp.where(~jnp.eye(n, dtype=bool)[:, :, None], ramps[None], 0.0).max(axis=1)
     code = jnp.where(robot_code[None] > 0, robot_code[None], state.memory)
     chans = [code.astype(jnp.float32) / 8.0, jnp.broadcast_to(robot_value, (n, st.n_cells))]
     outside = [C.OBSTACLE / 8.0, 0.0]
     if not st.rescue:
         chans.append(params.recep_field[jnp.asarray(st.cls), state.variant])
         outside.append(-1.0)
-    chans += [self_dist, others]
+    chans += [self_dist, _others_max(ramps)]
     outside += [-1.0, 0.0]
-    world = jnp.stack(chans, axis=-1)  # [N, n, C]
-    world = jnp.concatenate([world, jnp.broadcast_to(jnp.array(outside), (n, 1, len(chans)))], 1)
-    cells = state.pos[:, None, None, :] + params.crop[state.head]  # [N, S, S, 2]
-    f = jnp.where(D.in_room(st, cells), D.flat(st, cells), st.n_cells).reshape(n, s * s)
-    crop = jax.vmap(lambda w, i: w[i])(world, f)  # [N, S*S, C]
-    first = 2
-    last = len(chans) - 1
-    dist = crop[..., first:last]
-    top = jnp.max(dist, axis=1, keepdims=True)
+    world = jnp.stack(chans, axis=1)  # [N, C, n]
+    cells = (state.pos[:, None, None, :] + params.crop[state.head]).reshape(n, s * s, 2)
+    inside = D.in_room(st, cells)[:, None, :]  # [N, 1, S*S]
+    crop = jnp.take_along_axis(world, D.flat(st, cells)[:, None, :], axis=2)  # [N, C, S*S]
+    crop = jnp.where(inside, crop, jnp.array(outside, jnp.float32)[:, None])
+    first, last = 2, len(chans) - 1
+    dist = crop[:, first:last]
+    top = jnp.max(dist, axis=2, keepdims=True)
     dist = jnp.where(dist < 0, top, dist)
-    dist = DIST_SCALE * (dist - jnp.min(dist, axis=1, keepdims=True))
-    crop = jnp.concatenate([crop[..., :first], dist, crop[..., last:]], axis=-1)
-    return crop.reshape(n, s, s, len(chans))
+    dist = DIST_SCALE * (dist - jnp.min(dist, axis=2, keepdims=True))
+    crop = jnp.concatenate([crop[:, :first], dist, crop[:, last:]], axis=1)
+    return jnp.moveaxis(crop, 1, 2).reshape(n, s, s, len(chans))
 
 
 def global_map(st, params, state, robot_code, robot_value, self_dist, ramps) -> jax.Array:

@@ -122,3 +122,33 @@ def test_same_key_same_episode_and_random_rollout_ends():
     assert bool(jnp.isfinite(reward).all()) and bool(jnp.isfinite(info["team_reward"]).all())
     c = run(jax.random.key(8))
     assert not np.array_equal(np.asarray(c[1][1].pos), np.asarray(a[1][1].pos))
+
+
+def test_batched_step_optimistic_reset():
+    """env.step_batch: one reset candidate for 3 envs; ended envs restart (every robot decides,
+    counters at 0), the others keep their observation as final_observation."""
+    env = _env("4L-SmallEmpty")
+    params, n_envs = env.default_params, 3
+
+    def body(carry, key):
+        obs, state = carry
+        k_a, k_s = jax.random.split(key)
+        actions = jax.random.categorical(k_a, jnp.where(obs.action_mask, 0.0, -jnp.inf))
+        obs, state, reward, term, trunc, info = env.step_batch(
+            k_s, state, actions, params, n_reset=1
+        )
+        fin = info["final_observation"]
+        kept = jnp.all(fin.local == obs.local, axis=(1, 2, 3, 4))
+        return (obs, state), (term | trunc, kept, obs.decide.all(-1), state.decisions, reward)
+
+    @jax.jit
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        first = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, n_envs), params)
+        return jax.lax.scan(body, first, jax.random.split(k1, LONG))[1]
+
+    done, kept, all_decide, decisions, reward = run(jax.random.key(3))
+    assert bool(done.any(axis=0).all())  # every env reached an episode end
+    assert bool(all_decide[done].all()) and bool((decisions[done] == 0).all())
+    assert bool(kept[~done].all())
+    assert bool(jnp.isfinite(reward).all())

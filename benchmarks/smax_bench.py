@@ -1,0 +1,144 @@
+"""Training throughput of the SMAX episode loop (issue 6): env steps/s per seed and in total.
+
+    python -m benchmarks.smax_bench [--maps 3s5z 5m_vs_6m] [--algos ...] [--seeds 1 2 5]
+        [--steps 3000] [--breakdown] [--out benchmarks/results/smax_bench.json]
+
+For each (map, algo, number of vmapped seeds) the compiled ``sequence.train_until`` program
+(collect 8 episodes → add → one update of a 32-episode batch, GRU hidden 64) is compiled
+(timed apart), warmed up past learning start, then timed over ``--steps`` further env steps
+per seed. Only real (filled) env steps are counted; the padded steps after an episode ends
+are stepped too but not counted. ``--breakdown`` also times the two halves alone (one
+``collect`` of 8 episodes and one ``learn_step``) to say where the time goes.
+
+Reference (``../shared/anchors.md``, same kind of machine, unloaded): JaxMARL's QMIX on SMAX
+3s5z, GRU hidden 64, 780 env steps/s with one seed, 306 per seed with two vmapped seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+JAXMARL_QMIX_3S5Z = {"1": 780.0, "2": 306.0}
+
+
+def _args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.smax_bench", description=__doc__)
+    p.add_argument("--maps", nargs="+", default=["3s5z", "5m_vs_6m"])
+    p.add_argument("--algos", nargs="+", default=["qrainbow", "qatten", "qmix", "vdn"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
+    p.add_argument("--steps", type=int, default=3000, help="timed env steps per seed")
+    p.add_argument("--envs", type=int, default=8)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--breakdown", action="store_true")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/smax_bench.json"))
+    return p.parse_args(argv)
+
+
+def _trainer(args, map_name: str, algo: str):
+    from experiments.smac_curves import build
+
+    ns = argparse.Namespace(
+        agent="gru",
+        batch=args.batch,
+        target_episodes=200,
+        envs=args.envs,
+        buffer=5000,
+        steps=10 * args.steps,
+        eps_anneal=None,
+    )
+    return build(ns, map_name, algo)
+
+
+def bench_loop(args, trainer, n_seeds: int) -> dict:
+    """Compile time and steady-state env steps/s of ``train_until`` with ``n_seeds`` seeds."""
+    import jax
+
+    from qrainbow_jax import sequence
+
+    keys = jax.random.split(jax.random.key(0), n_seeds)
+    runner = jax.vmap(partial(sequence.init_runner, trainer))(keys)
+    fn = jax.jit(jax.vmap(partial(sequence.train_until, trainer), in_axes=(0, None)))
+    t0 = time.perf_counter()
+    fn = fn.lower(runner, np.int32(0)).compile()
+    compile_s = time.perf_counter() - t0
+    warm = args.batch * 100  # past learning start (buffer holds a batch)
+    runner, _ = fn(runner, np.int32(warm))
+    jax.block_until_ready(runner)
+    start = np.asarray(runner.env_steps).copy()
+    u0 = np.asarray(runner.updates).copy()
+    t0 = time.perf_counter()
+    runner, _ = fn(runner, np.int32(int(start.max()) + args.steps))
+    jax.block_until_ready(runner)
+    wall = time.perf_counter() - t0
+    added = np.asarray(runner.env_steps) - start
+    return {
+        "seeds": n_seeds,
+        "compile_s": compile_s,
+        "wall_s": wall,
+        "env_steps_per_s_per_seed": float(added.mean() / wall),
+        "env_steps_per_s_total": float(added.sum() / wall),
+        "updates_per_s_per_seed": float(np.mean(np.asarray(runner.updates) - u0) / wall),
+    }
+
+
+def bench_breakdown(args, trainer) -> dict:
+    """Seconds per call of one ``collect`` (n_envs episodes) and one ``learn_step`` (1 seed)."""
+    import jax
+
+    from qrainbow_jax import sequence
+    from qrainbow_jax.learner import HyperParams
+
+    runner = sequence.init_runner(trainer, jax.random.key(1))
+    col = jax.jit(lambda p, k: sequence.collect(trainer, p, k, 1.0, args.envs))
+    eps = col(runner.params, jax.random.key(2))
+    buf = runner.buffer
+    for _ in range(-(-args.batch // args.envs)):
+        buf = trainer.buffer.add(buf, eps)
+    runner = runner.replace(buffer=buf)
+    hp = HyperParams.from_config(trainer.cfg)
+    learn = jax.jit(lambda r, k: sequence.learn_step(trainer, r, k, hp)[0])
+    jax.block_until_ready(learn(runner, jax.random.key(3)))
+    out = {"filled_steps_per_collect": float(np.sum(np.asarray(eps.filled)))}
+    for name, f, a in (("collect_s", col, runner.params), ("learn_step_s", learn, runner)):
+        t0 = time.perf_counter()
+        for i in range(5):
+            jax.block_until_ready(f(a, jax.random.key(10 + i)))
+        out[name] = (time.perf_counter() - t0) / 5
+    return out
+
+
+def main(argv=None) -> dict:
+    args = _args(argv)
+    from experiments.smac_curves import _setup_jax
+
+    _setup_jax()
+    results = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
+    results.update(
+        reference={"jaxmarl_qmix_3s5z_hidden64_per_seed": JAXMARL_QMIX_3S5Z},
+        settings={"envs": args.envs, "batch": args.batch, "timed_steps": args.steps},
+        machine=f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start",
+    )
+    for m in args.maps:
+        for a in args.algos:
+            trainer = _trainer(args, m, a)
+            rec = results["runs"].setdefault(m, {}).setdefault(a, {})
+            for n in args.seeds:
+                rec[str(n)] = bench_loop(args, trainer, n)
+                print(m, a, n, rec[str(n)], flush=True)
+                args.out.write_text(json.dumps(results, indent=1))
+            if args.breakdown:
+                rec["breakdown"] = bench_breakdown(args, trainer)
+                print(m, a, rec["breakdown"], flush=True)
+                args.out.write_text(json.dumps(results, indent=1))
+    return results
+
+
+if __name__ == "__main__":
+    main()

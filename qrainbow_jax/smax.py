@@ -1,0 +1,152 @@
+"""JaxMARL SMAX as plain arrays with the agents on a leading axis (the SMAC-like task, issue 6).
+
+SMAX (``jaxmarl.environments.smax``) is JaxMARL's JAX re-implementation of SMAC: the same map
+names and unit types, heuristic enemies, per-agent observations, a global world state and
+available-action masks, episodes capped at 100 steps. This adapter turns its name-keyed dicts
+into arrays and makes the step synchronous in Qrainbow's terms: every agent decides at every
+step (``decide ≡ 1``) and every duration is 1.
+
+Public API (N allies, A = n_enemies + 5 actions, O obs size, S world-state size, U = 10)
+------------------------------------------------------------------------------------------
+``MAPS``: the SMAX maps the benchmark accepts. ``make_env(map_name) -> SmaxEnv`` (static).
+``SmaxEnv.reset(key) -> (env_state, SmaxObs)``; ``SmaxEnv.step(key, env_state, actions i32[N])
+-> (env_state, SmaxObs, SmaxStepOut)``: no auto-reset (the episode loop of ``sequence.py``
+starts every episode from ``reset`` and masks the steps after the end).
+``SmaxObs``: obs f32[N, O], state f32[S], avail bool[N, A], alive bool[N], features f32[N, U]
+(each ally's own rows of the world state: Qatten's keys u_i, algo-spec §2.2). The world state
+is SMAX's with unit positions divided by the map size (SMAX gives them in map units, 0–32,
+which blow up Qatten's attention logits; SMAC's state is normalised too).
+``SmaxStepOut``: reward f32[] (team reward, shared), terminated bool[] (a side is wiped out),
+truncated bool[] (the 100-step limit without a wipe-out), won bool[] (all enemies dead and an
+ally alive: SMAX's won_battle rule), done bool[] = terminated | truncated.
+
+Dead agents: SMAX lets a dead unit take only action 4 (stop); ``alive`` is False and its world
+state rows are zero. Action layout: 0–3 move (N, E, S, W), 4 stop, 5.. attack enemy j.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+MAPS = (
+    "3m",
+    "2s3z",
+    "25m",
+    "3s5z",
+    "8m",
+    "5m_vs_6m",
+    "10m_vs_11m",
+    "27m_vs_30m",
+    "3s5z_vs_3s6z",
+    "3s_vs_5z",
+    "6h_vs_8z",
+)
+UNIT_DIM = 10  # SMAX own features: health, x, y, cooldown + 6 unit-type bits
+
+
+@struct.dataclass
+class SmaxObs:
+    """What the agents and the mixer see at one step (shapes in the module docstring)."""
+
+    obs: jax.Array
+    state: jax.Array
+    avail: jax.Array
+    alive: jax.Array
+    features: jax.Array
+
+
+@struct.dataclass
+class SmaxStepOut:
+    """Scalars of one transition: reward, terminated, truncated, won, done."""
+
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    won: jax.Array
+    done: jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SmaxEnv:
+    """Static wrapper of one ``HeuristicEnemySMAX`` map (hashable by identity)."""
+
+    map_name: str
+    env: Any
+    n_agents: int
+    n_enemies: int
+    n_actions: int
+    obs_dim: int
+    state_dim: int
+    episode_limit: int
+    state_scale: Any = None  # f32[S] per-entry scale of the world state
+    unit_dim: int = UNIT_DIM
+
+    def reset(self, key: jax.Array) -> tuple[Any, SmaxObs]:
+        """key -> (env_state, SmaxObs at t = 0)."""
+        obs, env_state = self.env.reset(key)
+        return env_state, self._observe(obs, env_state)
+
+    def step(
+        self, key: jax.Array, env_state: Any, actions: jax.Array
+    ) -> tuple[Any, SmaxObs, SmaxStepOut]:
+        """One synchronous step of every ally. actions i32[N] -> (state', obs', out)."""
+        acts = {a: actions[i] for i, a in enumerate(self.env.agents)}
+        obs, env_state, rewards, _, _ = self.env.step_env(key, env_state, acts)
+        return env_state, self._observe(obs, env_state), self._outcome(env_state, rewards)
+
+    def _observe(self, obs: dict, env_state: Any) -> SmaxObs:
+        agents = self.env.agents
+        o = jnp.stack([obs[a] for a in agents]).astype(jnp.float32)
+        avail_d = self.env.get_avail_actions(env_state)
+        avail = jnp.stack([avail_d[a] for a in agents]).astype(jnp.bool_)
+        state = obs["world_state"].astype(jnp.float32) * self.state_scale
+        feats = state[: self.n_agents * self.unit_dim].reshape(self.n_agents, self.unit_dim)
+        alive = env_state.state.unit_alive[: self.n_agents].astype(jnp.bool_)
+        return SmaxObs(o, state, avail, alive, feats)
+
+    def _outcome(self, env_state: Any, rewards: dict) -> SmaxStepOut:
+        alive = env_state.state.unit_alive
+        allies_dead = jnp.all(~alive[: self.n_agents])
+        enemies_dead = jnp.all(~alive[self.n_agents :])
+        terminated = allies_dead | enemies_dead
+        done = env_state.state.done.astype(jnp.bool_)
+        truncated = done & ~terminated
+        won = enemies_dead & ~allies_dead
+        reward = rewards[self.env.agents[0]].astype(jnp.float32)
+        return SmaxStepOut(reward, terminated, truncated, won, done)
+
+
+def make_env(map_name: str, **env_kwargs: Any) -> SmaxEnv:
+    """A ``SmaxEnv`` for ``map_name`` (one of ``MAPS``) with heuristic enemies.
+
+    Raises:
+      ValueError: naming the map and the allowed ones.
+    """
+    if map_name not in MAPS:
+        raise ValueError(f"map_name={map_name!r} is not a SMAX map; allowed: {list(MAPS)}")
+    from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
+
+    env = HeuristicEnemySMAX(scenario=map_name_to_scenario(map_name), **env_kwargs)
+    n = env.num_agents
+    n_units = n + env.num_enemies
+    unit_scale = np.ones((n_units, UNIT_DIM), np.float32)
+    unit_scale[:, 1] = 1.0 / env.map_width
+    unit_scale[:, 2] = 1.0 / env.map_height
+    scale = np.concatenate([unit_scale.reshape(-1), np.ones(2 * n_units, np.float32)])
+    return SmaxEnv(
+        map_name=map_name,
+        env=env,
+        n_agents=n,
+        n_enemies=env.num_enemies,
+        n_actions=env.num_ally_actions,
+        obs_dim=env.obs_size,
+        state_dim=env.state_size,
+        episode_limit=env.max_steps,
+        state_scale=scale,
+    )

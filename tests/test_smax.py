@@ -1,0 +1,310 @@
+"""SMAX adapter, sequence loss (algo-spec §9 tests 13, 14, 22, 28) and the smac_curves command."""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qrainbow_jax import sequence
+from qrainbow_jax.config import preset
+from qrainbow_jax.smax import SmaxEnv, make_env
+
+# ------------------------------------------------------------------------------ the adapter
+
+
+@pytest.fixture(scope="module")
+def env3m() -> SmaxEnv:
+    return make_env("3m")
+
+
+def _random_rollout(env: SmaxEnv, key, kill_enemies, n_steps: int):
+    """Reset, optionally zero the enemies' health, then ``n_steps`` random available actions."""
+    k_reset, k_steps = jax.random.split(key)
+    state, ob0 = env.reset(k_reset)
+    inner = state.state
+    health = jnp.where(
+        kill_enemies & (jnp.arange(inner.unit_health.shape[0]) >= env.n_agents),
+        0.0,
+        inner.unit_health,
+    )
+    state = state.replace(state=inner.replace(unit_health=health))
+
+    def step(carry, k):
+        st, ob = carry
+        k_a, k_e = jax.random.split(k)
+        logits = jnp.where(ob.avail, 0.0, -jnp.inf)
+        a = jax.random.categorical(k_a, logits).astype(jnp.int32)
+        st, ob2, out = env.step(k_e, st, a)
+        return (st, ob2), (ob2, out)
+
+    _, (obs, outs) = jax.lax.scan(step, (state, ob0), jax.random.split(k_steps, n_steps))
+    return ob0, obs, outs
+
+
+@pytest.fixture(scope="module")
+def rollouts(env3m):
+    f = jax.jit(jax.vmap(partial(_random_rollout, env3m, n_steps=env3m.episode_limit)))
+    keys = jax.random.split(jax.random.key(7), 4)
+    kill = jnp.array([False, False, False, True])
+    return jax.device_get(f(keys, kill))
+
+
+def test_adapter_shapes(env3m, rollouts):
+    ob0, obs, outs = rollouts
+    n, a = env3m.n_agents, env3m.n_actions
+    assert (n, a, env3m.n_enemies) == (3, 8, 3)
+    assert ob0.obs.shape == (4, n, env3m.obs_dim) and ob0.obs.dtype == np.float32
+    assert ob0.state.shape == (4, env3m.state_dim)
+    assert ob0.avail.shape == (4, n, a) and ob0.avail.dtype == np.bool_
+    assert ob0.features.shape == (4, n, env3m.unit_dim)
+    np.testing.assert_array_equal(ob0.features.reshape(4, -1), ob0.state[:, : n * env3m.unit_dim])
+    assert obs.obs.shape == (4, env3m.episode_limit, n, env3m.obs_dim)
+    assert np.all(np.isfinite(obs.obs)) and np.all(np.isfinite(obs.state))
+    n_units = n + env3m.n_enemies
+    units = obs.state[..., : n_units * env3m.unit_dim].reshape(4, -1, n_units, env3m.unit_dim)
+    assert np.all((units[..., 1:3] >= 0.0) & (units[..., 1:3] <= 1.0))  # positions / map size
+    assert ob0.alive.all()
+
+
+def test_dead_agents_and_unavailable_actions(rollouts, env3m):
+    _, obs, _ = rollouts
+    dead = ~obs.alive  # [E, T, N]
+    assert dead.any(), "random allies never died: the dead-agent checks did not run"
+    only_stop = np.zeros(env3m.n_actions, bool)
+    only_stop[4] = True
+    np.testing.assert_array_equal(
+        obs.avail[dead], np.broadcast_to(only_stop, obs.avail[dead].shape)
+    )
+    assert np.all(obs.features[dead] == 0.0)  # a dead unit's world-state rows are zero
+    live = obs.alive
+    assert np.all(obs.avail[live][:, :5].sum(-1) >= 1)
+    # attack actions only where an enemy is in range: never all attack actions for everyone
+    assert not obs.avail[..., 5:].all()
+
+
+def test_win_flag_and_termination(rollouts, env3m):
+    _, obs, outs = rollouts
+    # episodes 0-2: random play; every episode ends by a wipe-out or by truncation at T
+    done_any = outs.done.any(axis=1)
+    assert done_any.all()
+    first = outs.done.argmax(axis=1)
+    for e in range(4):
+        t = first[e]
+        assert outs.terminated[e, t] != outs.truncated[e, t]
+        if outs.truncated[e, t]:
+            assert t == env3m.episode_limit - 1
+        if outs.won[e, t]:
+            assert outs.terminated[e, t] and obs.alive[e, t].any()
+    # episode 3: the enemies were wiped out before the first step -> a win at t = 0
+    assert outs.won[3, 0] and outs.terminated[3, 0] and not outs.truncated[3, 0]
+    assert outs.reward[3, 0] >= 1.0  # SMAX's won_battle bonus
+    assert not outs.won[:3, : first.min()].any()
+
+
+def test_make_env_rejects_unknown_map():
+    with pytest.raises(ValueError, match="2s_vs_1sc.*allowed"):
+        make_env("2s_vs_1sc")
+
+
+# ------------------------------------------------------------------------------ the sequence loss
+
+T, N, A, O, S = 6, 2, 4, 3, 5
+
+
+def _fake_trainer(algo="qrainbow", **over):
+    env = SmaxEnv("fake", None, N, 2, A, O, S, T, state_scale=None, unit_dim=3)
+    cfg = preset(algo, task="smac", replay__batch_size=2, **over)
+    return sequence.build_trainer(cfg, env, sequence.LoopSettings(n_envs=2, capacity=4))
+
+
+def _episodes(key, b=2, end=4, terminal=True) -> sequence.Episode:
+    ks = jax.random.split(key, 6)
+    avail = jax.random.bernoulli(ks[0], 0.7, (b, T + 1, N, A)).at[..., 0].set(True)
+    filled = jnp.arange(T) < end
+    term = (jnp.arange(T) == end - 1) & terminal
+    return sequence.Episode(
+        obs=jax.random.normal(ks[1], (b, T + 1, N, O)),
+        state=jax.random.normal(ks[2], (b, T + 1, S)),
+        features=jax.random.normal(ks[3], (b, T + 1, N, 3)),
+        avail=avail,
+        actions=jax.random.randint(ks[4], (b, T, N), 0, A),
+        reward=jax.random.normal(ks[5], (b, T)),
+        terminated=jnp.broadcast_to(term, (b, T)),
+        filled=jnp.broadcast_to(filled, (b, T)),
+        reset=jnp.broadcast_to(jnp.arange(T + 1) == 0, (b, T + 1)),
+        won=jnp.zeros((b,), bool),
+    )
+
+
+def _loss_and_grads(tr, params, batch):
+    from qrainbow_jax.learner import HyperParams
+
+    hp = HyperParams.from_config(tr.cfg)
+    w = jnp.array([1.0, 0.5])
+    f = jax.value_and_grad(sequence.sequence_loss, has_aux=True)
+    (loss, aux), g = f(params, jax.tree.map(lambda x: 0.9 * x, params), batch, w, hp, tr)
+    return loss, aux["priorities"], g
+
+
+@pytest.fixture(scope="module")
+def fake():
+    tr = _fake_trainer()
+    return tr, sequence.init_params(tr, jax.random.key(0))
+
+
+def test_episode_masks():
+    filled = jnp.array([1, 1, 1, 1, 1, 0], bool)
+    term = jnp.array([0, 0, 1, 0, 0, 0], bool)
+    np.testing.assert_array_equal(sequence.episode_masks(filled, term), [1, 1, 1, 0, 0, 0])
+
+
+def test_padding_changes_nothing(fake):
+    """Spec test 13: padded steps change neither loss, nor gradients, nor priorities."""
+    tr, params = fake
+    ep = _episodes(jax.random.key(1), end=4, terminal=True)
+    junk = _episodes(jax.random.key(2), end=4, terminal=True)
+    pad_o = (jnp.arange(T + 1) >= 4)[None, :, None, None]  # obs 4 is the (terminal) next obs
+    pad_t = (jnp.arange(T) >= 4)[None, :, None]
+    changed = ep.replace(
+        obs=jnp.where(pad_o, 1e3 * junk.obs, ep.obs),
+        features=jnp.where(pad_o, junk.features, ep.features),
+        state=jnp.where(pad_o[..., 0], junk.state, ep.state),
+        avail=jnp.where(pad_o, junk.avail, ep.avail),
+        actions=jnp.where(pad_t, junk.actions, ep.actions),
+        reward=jnp.where(pad_t[..., 0], 1e3, ep.reward),
+    )
+    a, b = _loss_and_grads(tr, params, ep), _loss_and_grads(tr, params, changed)
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-6)
+    np.testing.assert_allclose(a[1], b[1], rtol=1e-6)
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7), a[2], b[2])
+
+
+def test_done_alignment_terminal_flag(fake):
+    """Spec test 14: bootstrapping stops on the post-step flag; shifting it changes the loss."""
+    tr, params = fake
+    ep = _episodes(jax.random.key(3), end=T, terminal=False)  # truncated: bootstraps at T
+    base = _loss_and_grads(tr, params, ep)[0]
+    moved_obs = ep.replace(obs=ep.obs.at[:, T].add(1.0))
+    assert not np.isclose(_loss_and_grads(tr, params, moved_obs)[0], base)  # T bootstraps
+    term = ep.replace(terminated=ep.terminated.at[:, T - 1].set(True))
+    l_term = _loss_and_grads(tr, params, term)[0]
+    l_term_moved = _loss_and_grads(tr, params, term.replace(obs=term.obs.at[:, T].add(1.0)))[0]
+    np.testing.assert_allclose(l_term, l_term_moved, rtol=1e-6)  # terminal: obs T unused
+    shifted = ep.replace(terminated=ep.terminated.at[:, T - 2].set(True))
+    assert not np.isclose(_loss_and_grads(tr, params, shifted)[0], l_term)
+
+
+def test_done_alignment_rnn_reset(fake):
+    """The GRU resets on the pre-step flag: Q from t = 3 equals a fresh unroll from t = 3."""
+    tr, params = fake
+    ep = _episodes(jax.random.key(4), end=T, terminal=False)
+    reset3 = ep.replace(reset=ep.reset.at[:, 3].set(True))
+    q = sequence.unroll_q(tr, params["agents"], reset3)
+    tail = jax.tree.map(lambda x: x[:, 3:] if x.ndim > 1 else x, ep)
+    tail = tail.replace(reset=tail.reset.at[:, 0].set(True))
+    q_tail = sequence.unroll_q(tr, params["agents"], tail)
+    # the last-action input at t = 3 is a_2 in the full sequence but "none" in the tail:
+    # compare the recurrent part only through Q with the last-action input switched off
+    del q, q_tail
+    tr2 = _fake_trainer(network__obs_last_action=False)
+    p2 = sequence.init_params(tr2, jax.random.key(5))
+    q = sequence.unroll_q(tr2, p2["agents"], reset3)
+    q_tail = sequence.unroll_q(tr2, p2["agents"], tail)
+    np.testing.assert_allclose(q[3:], q_tail, rtol=1e-5, atol=1e-6)
+    q_noreset = sequence.unroll_q(tr2, p2["agents"], ep)
+    assert not np.allclose(q_noreset[3:], q_tail)
+
+
+def test_episode_priority_formula():
+    delta = jnp.array([[1.0, -2.0, 3.0, 9.0]])
+    mask = jnp.array([[1.0, 1.0, 1.0, 0.0]])
+    np.testing.assert_allclose(sequence.episode_priorities(delta, mask), [6.0 / np.sqrt(3.0)])
+
+
+def test_learn_step_vmap_over_seeds_matches_single():
+    """Spec test 28 (learner half): seed k in vmap(learn_step) equals learn_step alone."""
+    tr = _fake_trainer()
+    keys = jax.random.split(jax.random.key(9), 2)
+
+    def one(key):
+        r = sequence.init_runner(tr, key)
+        r = r.replace(buffer=tr.buffer.add(r.buffer, _episodes(key, b=2)))
+        return sequence.learn_step(tr, r, key, _hp(tr))[0]
+
+    both = jax.jit(jax.vmap(one))(keys)
+    solo = jax.jit(one)(keys[1])
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x[1], y, rtol=1e-5, atol=1e-6), both, solo)
+    assert not np.allclose(jax.tree.leaves(both)[0][0], jax.tree.leaves(both)[0][1])
+
+
+def _hp(tr):
+    from qrainbow_jax.learner import HyperParams
+
+    return HyperParams.from_config(tr.cfg)
+
+
+def test_trainer_rejects_unsupported_config(env3m):
+    cfg = preset("iql", task="smac")
+    with pytest.raises(ValueError, match="mixer.kind='none'"):
+        sequence.build_trainer(cfg, env3m, sequence.LoopSettings())
+
+
+# ------------------------------------------------------------------------------ the command
+
+
+def test_smac_curves_quick(tmp_path):
+    from experiments import smac_curves
+
+    res = smac_curves.main(["--quick", "--out", str(tmp_path)])
+    rec = res["runs"]["3m"]["qrainbow"]
+    assert len(rec["seeds"]) == 2
+    for s in rec["seeds"]:
+        assert len(s["curve"]["env_steps"]) == len(s["curve"]["test_win_rate"]) >= 2
+        assert 0.0 <= s["final_test_win_rate"] <= 1.0
+        assert s["curve"]["env_steps"][-1] >= 200
+    assert res["budget"]["steps"] == 200 and "quick" in res["budget"]["label"]
+    on_disk = json.loads((tmp_path / "smax_winrates.json").read_text())
+    assert on_disk["runs"]["3m"]["qrainbow"]["steps"] == 200
+    assert (tmp_path / "smax_winrates.png").stat().st_size > 0
+    assert "qrainbow" in (tmp_path / "smax_winrates.md").read_text()
+    assert (tmp_path / "checkpoints" / "3m__qrainbow.pkl").exists()
+    again = smac_curves.main(["--quick", "--out", str(tmp_path), "--resume"])  # skips: done
+    assert again["runs"]["3m"]["qrainbow"]["seeds"] == rec["seeds"]
+
+
+# ------------------------------------------------------------------------------ slow
+
+
+@pytest.mark.slow
+def test_vmap_seeds_match_separate_runs(env3m):
+    """Spec test 28 (whole loop): seed k inside jit(vmap(train)) equals jit(train) with seed k."""
+    cfg = preset("qrainbow", task="smac", replay__batch_size=4)
+    tr = sequence.build_trainer(cfg, env3m, sequence.LoopSettings(n_envs=4, capacity=16))
+    keys = jax.random.split(jax.random.key(3), 2)
+    run = partial(sequence.train_chunk, tr, n_iters=3)
+    both, _ = jax.jit(jax.vmap(lambda k: run(sequence.init_runner(tr, k))))(keys)
+    solo, _ = jax.jit(lambda k: run(sequence.init_runner(tr, k)))(keys[1])
+    leaves = jax.tree.leaves(both.params), jax.tree.leaves(solo.params)
+    for x, y in zip(*leaves, strict=True):
+        np.testing.assert_allclose(x[1], y, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_qrainbow_beats_random_on_3m(env3m):
+    """After 40k env steps Qrainbow's greedy return on 3m clearly beats a random policy."""
+    cfg = preset("qrainbow", task="smac", replay__batch_size=32, target_period=50)
+    settings = sequence.LoopSettings(n_envs=8, capacity=2000, epsilon_anneal_steps=20_000)
+    tr = sequence.build_trainer(cfg, env3m, settings)
+    keys = jax.random.split(jax.random.key(11), 2)
+    train = jax.jit(jax.vmap(partial(sequence.train_and_evaluate, tr, n_test=32), (0, None)))
+    runner = jax.vmap(partial(sequence.init_runner, tr))(keys)
+    runner, m = train(runner, np.int32(40_000))
+    rand = jax.jit(lambda k: sequence.collect(tr, runner.params, k, 1.0, 64))(keys[0])
+    random_return = float(jnp.mean(jnp.sum(rand.reward, -1)))
+    assert float(np.mean(m["test_return"])) > random_return + 0.3, (m, random_return)
+    assert float(np.mean(m["test_win_rate"])) > float(np.mean(rand.won)) + 0.2

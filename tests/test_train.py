@@ -1,0 +1,384 @@
+"""The compiled training loop (issue 4): runner shapes, chunking, vmapped settings, records.
+
+Most tests use ``ToyEnv``, a tiny environment that meets the macro-step contract of
+docs/architecture.md §1 (so they compile in seconds): 2 agents on a 4×4 grid, each choosing a
+target cell; a macro-action lasts 1–3 primitive steps; the episode terminates when an agent
+reaches the goal cell (shown in every local map) and is truncated after ``T_MAX`` macro-steps.
+One fast test runs the real grid world (4L-SmallEmpty); the ``slow`` test trains it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from qrainbow_jax import evaluation, rollout
+from qrainbow_jax import train as T
+from qrainbow_jax.config import NetworkConfig, preset
+
+# ------------------------------------------------------------------ a contract-meeting toy env
+
+S, N, T_MAX = 4, 2, 6
+
+
+@struct.dataclass
+class ToyParams:
+    gamma_primitive: jax.Array
+
+
+@struct.dataclass
+class ToyObs:
+    local: jax.Array  # f32[N, S, S, 2] goal one-hot, own position one-hot
+    state: jax.Array  # f32[S, S, 2] goal, all positions
+    action_mask: jax.Array  # bool[N, S*S]
+    decide: jax.Array  # bool[N]
+
+
+@struct.dataclass
+class ToyState:
+    goal: jax.Array  # i32[]
+    pos: jax.Array  # i32[N]
+    target: jax.Array  # i32[N]
+    remaining: jax.Array  # i32[N] primitive steps left of the running macro-action
+    decide: jax.Array  # bool[N]
+    t: jax.Array  # i32[] macro-steps this episode
+    clock: jax.Array  # i32[] primitive steps this episode
+    decisions: jax.Array  # i32[]
+
+
+class ToyEnv:
+    n_robots = N
+    robot_types = ("a", "a")
+    n_action_channels = (1, 1)
+    default_params = ToyParams(jnp.float32(0.9))
+
+    def _obs(self, s: ToyState) -> ToyObs:
+        goal = jax.nn.one_hot(s.goal, S * S)
+        own = jax.nn.one_hot(s.pos, S * S)
+        local = jnp.stack([jnp.broadcast_to(goal, own.shape), own], -1).reshape(N, S, S, 2)
+        state = jnp.stack([goal, own.max(0)], -1).reshape(S, S, 2)
+        return ToyObs(local, state, jnp.ones((N, S * S), bool), s.decide)
+
+    def reset(self, key, params):
+        k1, k2 = jax.random.split(key)
+        z = jnp.zeros((N,), jnp.int32)
+        s = ToyState(
+            goal=jax.random.randint(k1, (), 0, S * S),
+            pos=jax.random.randint(k2, (N,), 0, S * S),
+            target=z,
+            remaining=z,
+            decide=jnp.ones((N,), bool),
+            t=jnp.int32(0),
+            clock=jnp.int32(0),
+            decisions=jnp.int32(0),
+        )
+        return self._obs(s), s
+
+    def step(self, key, s: ToyState, actions, params):
+        target = jnp.where(s.decide, actions, s.target)
+        remaining = jnp.where(s.decide, 1 + jnp.abs(actions - s.pos) % 3, s.remaining)
+        dur = jnp.min(remaining)
+        remaining = remaining - dur
+        ended = remaining == 0
+        pos = jnp.where(ended, target, s.pos)
+        hit = ended & (target == s.goal)
+        reward = hit.astype(jnp.float32)
+        team = reward.sum()
+        terminated = hit.any()
+        truncated = ~terminated & (s.t + 1 >= T_MAX)
+        done = terminated | truncated
+        decide = ended | done
+        s = s.replace(
+            pos=pos,
+            target=target,
+            remaining=remaining,
+            decide=decide,
+            t=s.t + 1,
+            clock=s.clock + dur,
+            decisions=s.decisions + jnp.sum(s.decide, dtype=jnp.int32),
+        )
+        obs = self._obs(s)
+        info = {
+            "team_reward": team,
+            "team_reward_discounted": team * params.gamma_primitive ** (dur - 1),
+            "duration": dur,
+            "clock_seconds": s.clock.astype(jnp.float32),
+            "decisions": s.decisions,
+            "cubes_delivered": terminated.astype(jnp.int32),
+            "robot_collisions": jnp.int32(0),
+            "final_observation": obs,
+        }
+        obs_r, s_r = self.reset(key, params)
+        s = jax.tree.map(lambda a, b: jnp.where(done, a, b), s_r, s)
+        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_r, obs)
+        return obs, s, reward, terminated, truncated, info
+
+
+ENV = ToyEnv()
+E, CAP, CHUNK = 3, 64, 4
+
+
+def tiny_cfg(**train_kw) -> T.TrainConfig:
+    lc = preset(
+        "qrainbow",
+        network=NetworkConfig(trunk_channels=(8,), state_embed_dim=16),
+        replay__capacity=CAP,
+        replay__batch_size=8,
+        target_period=5,
+        optimiser="adam",
+        lr=1e-3,
+        momentum=0.0,
+        weight_decay=0.0,
+    )
+    kw = dict(
+        learner=lc,
+        n_envs=E,
+        total_decisions=200,
+        learning_starts=8,
+        train_freq=2.0,
+        max_updates_per_iteration=3,
+        eval_episodes=4,
+        eval_max_steps=20,
+        chunk_iterations=CHUNK,
+        storage_scale=255.0,
+    )
+    kw.update(train_kw)
+    return T.TrainConfig(**kw)
+
+
+@pytest.fixture(scope="module")
+def trainer() -> T.Trainer:
+    cfg = tiny_cfg()
+    team, mixer = T.build_networks(cfg.learner, ENV.robot_types, ENV.n_action_channels)
+    return T.make_trainer(cfg, ENV, ENV.default_params, team, mixer)
+
+
+def leaves_equal(a, b) -> None:
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def settings(trainer, *lrs):
+    return [trainer.default_hparams(lr=lr) for lr in lrs]
+
+
+@pytest.fixture(scope="module")
+def single_runs(trainer):
+    """Two one-seed runs (lr 1e-3 and 3e-3), 2·CHUNK iterations each, as R=1 programs."""
+    out = []
+    for hp in settings(trainer, 1e-3, 3e-3):
+        keys, hps = T.make_runs(jax.random.key(7), [hp], 1)
+        runner = trainer.jit_init(keys, hps)
+        runner, m1 = trainer.jit_run_chunk(runner, CHUNK)
+        runner, m2 = trainer.jit_run_chunk(runner, CHUNK)
+        out.append((runner, jax.tree.map(lambda a, b: jnp.concatenate([a, b], 1), m1, m2)))
+    return out
+
+
+# ------------------------------------------------------------------ config
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="n_envs"):
+        T.TrainConfig(n_envs=0)
+    with pytest.raises(ValueError, match="train_freq"):
+        T.TrainConfig(train_freq=-1.0)
+    with pytest.raises(ValueError, match="eps_end"):
+        T.TrainConfig(eps_end=2.0)
+    with pytest.raises(ValueError, match="storage dtype"):
+        T.TrainConfig(storage_dtype="int4")
+    with pytest.raises(ValueError, match="nstep"):
+        T.TrainConfig(learner=preset("qrainbow", multistep="nstep"))
+    with pytest.raises(ValueError, match="unknown TrainHyperParams"):
+        T.TrainHyperParams.from_config(T.TrainConfig(), lrr=1.0)
+    cfg = T.TrainConfig(total_decisions=1000)
+    assert cfg.learning_starts_decisions == 25 and cfg.eval_eps == 0.01
+
+
+def test_storage_roundtrip_is_exact_on_grid_values():
+    st = rollout.Storage("uint8", 128.0)
+    x = jnp.asarray([0.0, 0.125, 0.5, 0.625, 1.0, 1.5, 1.9921875])
+    np.testing.assert_array_equal(st.decode(st.encode(x)), x)
+    assert st.encode(x).dtype == jnp.uint8
+    assert float(st.decode(st.encode(jnp.float32(0.3)))) == pytest.approx(0.3, abs=0.5 / 128)
+
+
+# ------------------------------------------------------------------ runner
+
+
+def test_runner_shapes(trainer):
+    keys, hps = T.make_runs(jax.random.key(0), settings(trainer, 1e-3, 3e-3), 1)
+    r = jax.eval_shape(trainer.jit_init, keys, hps)
+    assert r.held.shape == (2, E, N, S, S, 2) and r.held.dtype == jnp.float32
+    assert r.actions.shape == (2, E, N) and r.actions.dtype == jnp.int32
+    assert r.obs.decide.shape == (2, E, N) and r.ep_return.shape == (2, E)
+    assert r.buffer.items.obs.shape == (2, CAP, N, S, S, 2)
+    assert r.buffer.items.obs.dtype == jnp.uint8 and r.buffer.items.state.dtype == jnp.uint8
+    assert r.buffer.items.avail_next.shape == (2, CAP, N, S * S)
+    assert r.decisions.shape == (2,) and r.hparams.learner.lr.shape == (2,)
+    assert r.env_state.pos.shape == (2, E, N)
+
+
+def test_chunking_does_not_change_results(trainer, single_runs):
+    """2 chunks of n == 1 chunk of 2n (same key): every metric and the final state."""
+    runner2, metrics2 = single_runs[0]
+    keys, hps = T.make_runs(jax.random.key(7), settings(trainer, 1e-3), 1)
+    runner1, metrics1 = trainer.jit_run_chunk(trainer.jit_init(keys, hps), 2 * CHUNK)
+    leaves_equal(metrics1, metrics2)
+    leaves_equal(runner1, runner2)
+    assert int(metrics1.updates[0, -1]) > 0, "the test should reach the updates"
+
+
+def test_vmapped_settings_equal_sequential_runs(trainer, single_runs):
+    keys, hps = T.make_runs(jax.random.key(7), settings(trainer, 1e-3, 3e-3), 1)
+    runner = trainer.jit_init(keys, hps)
+    runner, m1 = trainer.jit_run_chunk(runner, CHUNK)
+    runner, m2 = trainer.jit_run_chunk(runner, CHUNK)
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 1), m1, m2)
+    for i, (_, single) in enumerate(single_runs):
+        mine = jax.tree.map(lambda x, i=i: x[i : i + 1], both)
+        np.testing.assert_array_equal(mine.decisions, single.decisions)
+        np.testing.assert_array_equal(mine.updates, single.updates)
+        for name in ("loss", "q_taken", "td_abs", "ret"):
+            np.testing.assert_allclose(
+                getattr(mine, name), getattr(single, name), rtol=1e-5, atol=1e-6
+            )
+    assert not np.allclose(both.loss[0], both.loss[1]), "two lrs should train differently"
+
+
+def test_same_key_same_metrics_different_seeds_differ(trainer):
+    hp = settings(trainer, 1e-3)
+    keys, hps = T.make_runs(jax.random.key(3), hp * 2, 1)  # same key twice
+    _, same = trainer.jit_run_chunk(trainer.jit_init(keys, hps), CHUNK)
+    leaves_equal(jax.tree.map(lambda x: x[0], same), jax.tree.map(lambda x: x[1], same))
+    keys, hps = T.make_runs(jax.random.key(3), hp, 2)  # two seeds
+    r, diff = trainer.jit_run_chunk(trainer.jit_init(keys, hps), CHUNK)
+    assert not np.array_equal(r.obs.local[0], r.obs.local[1])
+    assert not np.array_equal(diff.ret, diff.ret[::-1]) or not np.array_equal(
+        r.actions[0], r.actions[1]
+    )
+
+
+# ------------------------------------------------------------------ records
+
+
+def _sequences(runner):
+    """Replay items of run 0 as [iteration, env] (capacity not yet wrapped)."""
+    size = int(runner.buffer.size[0])
+    assert size <= CAP and size % E == 0
+    items = jax.tree.map(lambda x: np.asarray(x[0, :size]), runner.buffer.items)
+    return jax.tree.map(lambda x: x.reshape(size // E, E, *x.shape[1:]), items)
+
+
+def test_records_from_the_loop(single_runs):
+    runner, metrics = single_runs[0]
+    rec = _sequences(runner)
+    assert rec.act.shape[0] == 2 * CHUNK
+    # done_next at j is decide at j+1 (all True at episode ends, since the env resets)
+    np.testing.assert_array_equal(rec.done_next[:-1], rec.decide[1:])
+    # undone agents keep their macro-action
+    keep = ~rec.decide[1:]
+    np.testing.assert_array_equal(rec.act[1:][keep], rec.act[:-1][keep])
+    # held observations: next_obs of j is obs of j+1 except across an episode end
+    ends = rec.terminal[:-1]
+    np.testing.assert_array_equal(rec.next_obs[:-1][~ends], rec.obs[1:][~ends])
+    assert (rec.dur >= 0).all() and (rec.dur <= 3).all()
+    assert rec.done_next[rec.terminal].all(), "episode ends close every macro-action"
+    # bootstrap_on_truncation=False: every episode end is terminal, and only those
+    assert int(rec.terminal.sum()) == int(np.asarray(metrics.episodes).sum()) > 0
+    assert rec.decide[0].all(), "every agent decides after reset"
+
+
+def _fake_step(trunc: bool, term: bool, final_decide):
+    n = 3
+    obs = ToyObs(
+        local=jnp.zeros((1, n, S, S, 2)),
+        state=jnp.zeros((1, S, S, 2)),
+        action_mask=jnp.ones((1, n, S * S), bool),
+        decide=jnp.asarray([[True, False, False]]),
+    )
+    fin = obs.replace(local=jnp.ones((1, n, S, S, 2)), decide=jnp.asarray([final_decide]))
+    info = {
+        "final_observation": fin,
+        "team_reward": jnp.asarray([2.0]),
+        "team_reward_discounted": jnp.asarray([1.5]),
+        "duration": jnp.asarray([4]),
+    }
+    held = jnp.full((1, n, S, S, 2), 0.5)
+    args = (held, obs, jnp.asarray([[3, 1, 2]]), jnp.zeros((1, n)), jnp.asarray([term]))
+    return args + (jnp.asarray([trunc]), info)
+
+
+@pytest.mark.parametrize("bootstrap", [False, True])
+def test_make_records_flags(bootstrap):
+    kw = dict(discount_mode="duration", bootstrap_on_truncation=bootstrap, agent_rewards=False)
+    mid = rollout.make_records(*_fake_step(False, False, [False, True, False]), **kw)
+    assert not mid.terminal[0] and float(mid.rc[0]) == 1.5 and int(mid.dur[0]) == 4
+    np.testing.assert_array_equal(mid.done_next[0], [False, True, False])
+    np.testing.assert_array_equal(mid.next_obs[0, :, 0, 0, 0], [0.5, 1.0, 0.5])  # held / new
+    trunc = rollout.make_records(*_fake_step(True, False, [True] * 3), **kw)
+    assert bool(trunc.terminal[0]) == (not bootstrap)
+    term = rollout.make_records(*_fake_step(False, True, [True] * 3), **kw)
+    assert bool(term.terminal[0]) and term.done_next.all()
+    per = rollout.make_records(
+        *_fake_step(False, False, [True] * 3), **{**kw, "discount_mode": "per_decision"}
+    )
+    assert float(per.rc[0]) == 2.0
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+def test_evaluate_shapes_and_ends(trainer, single_runs):
+    runner, _ = single_runs[0]
+    m = trainer.jit_evaluate(runner, jax.random.split(jax.random.key(1), 1))
+    assert m.ret.shape == (1, 4) and m.time_cost.shape == (1, 4)
+    assert not np.asarray(m.capped).any(), "toy episodes end within T_MAX macro-steps"
+    assert (np.asarray(m.decisions) >= N).all()
+    summary = evaluation.summarise(jax.tree.map(lambda x: x[0], m))
+    assert set(summary) == set(evaluation.FIELDS)
+
+
+# ------------------------------------------------------------------ the real grid world
+
+
+def test_gridworld_smoke():
+    """A few iterations of Qrainbow on 4L-SmallEmpty (8 cells/m to keep it fast)."""
+    gridworld = pytest.importorskip("gridworld")
+    env = gridworld.make("4L-SmallEmpty", cells_per_metre=8)
+    cfg = tiny_cfg(n_envs=2, learning_starts=4, eval_episodes=2)
+    team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
+    tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
+    keys, hps = T.make_runs(jax.random.key(0), [tr.default_hparams()], 1)
+    runner, m = tr.jit_run_chunk(tr.jit_init(keys, hps), 6)
+    assert int(m.updates[0, -1]) > 0 and np.isfinite(np.asarray(m.loss)).all()
+    assert not bool(runner.nonfinite[0])
+    assert runner.buffer.items.obs.shape[2:] == (4, 8, 8, env.n_obs_channels)
+
+
+@pytest.mark.slow
+def test_training_beats_random():
+    """The make-train configuration, briefly: the learned policy beats the random policy."""
+    gridworld = pytest.importorskip("gridworld")
+    from gridworld.evaluate import evaluate as evaluate_policy
+    from gridworld.policies import random_policy
+
+    env = gridworld.make("4L-SmallEmpty")
+    cfg = dataclasses.replace(T.make_train_config(), total_decisions=20_000)
+    team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
+    tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
+    keys, hps = T.make_runs(jax.random.key(0), [tr.default_hparams()], 1)
+    runner = tr.jit_init(keys, hps)
+    while not bool(tr.done(runner)[0]):
+        runner, _ = tr.jit_run_chunk(runner)
+    learned = tr.jit_evaluate(runner, jax.random.split(jax.random.key(1), 1))
+    rand = evaluate_policy(env, random_policy, jax.random.key(1), n_episodes=20)
+    cubes = float(np.mean(learned.cubes_delivered))
+    assert cubes > float(np.mean(rand.cubes_delivered)) + 1.0, (cubes, rand.summary())

@@ -13,7 +13,8 @@ BASE_PYTHON ?= $(shell \
 	     && [ -x "$$(pyenv root)/versions/$$v/bin/python3.12" ]; then echo "$$(pyenv root)/versions/$$v/bin/python3.12"; \
 	else echo python3; fi)
 
-.PHONY: venv test test-slow test-all lint format bench train check-dynamics clean
+.PHONY: venv test test-slow test-all lint format bench bench-train bench-smax train scripted \
+	check-dynamics smac-quick smac-curves report clean
 
 venv: $(STAMP)
 
@@ -23,8 +24,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev,smax]'
 	@touch $(STAMP)
 
+# Two workers (one per core), whole files per worker so module fixtures compile once.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
@@ -40,11 +42,34 @@ format: $(STAMP)
 	$(PY) -m ruff format .
 	$(PY) -m ruff check --fix .
 
+# Environment and learner throughput (results in benchmarks/results/, tables: make report).
 bench: $(STAMP)
 	$(PY) -m benchmarks.env_bench
+	$(PY) -m benchmarks.learner_bench
+	$(PY) -m benchmarks.report
 
-train: $(STAMP)
+# End-to-end training and SMAX throughput: slow on 2 cores (see README, Known gaps).
+bench-train: $(STAMP)
+	$(PY) -m benchmarks.train_bench
+
+bench-smax: $(STAMP)
+	$(PY) -m benchmarks.smax_bench
+
+report: $(STAMP)
+	$(PY) -m benchmarks.report
+
+# Until the trainer meets its 5-minute budget (README, Known gaps), the default job is the
+# 20-episode scripted-versus-random evaluation of the default scenario, with pictures.
+train: scripted
+
+scripted: $(STAMP)
 	$(PY) -m experiments.evaluate_scripted --scenario 4L-SmallEmpty --episodes 20
+
+smac-quick: $(STAMP)
+	$(PY) -m experiments.smac_curves --quick --out runs/smax_quick
+
+smac-curves: $(STAMP)
+	$(PY) -m experiments.smac_curves
 
 check-dynamics: $(STAMP)
 	$(PY) -m experiments.check_dynamics

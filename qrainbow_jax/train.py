@@ -493,15 +493,22 @@ def run_updates(st: _Static, r: RunnerState, n_updates: jax.Array, beta, key):
     def cond(c):
         return c[0] < n_updates
 
+    # The stored records are read-only here: keep them out of the loop carry (only priorities
+    # change), so XLA does not thread the whole replay array through every update.
+    items = r.buffer.items
+
     def body(c):
-        i, learner, buf, sums, bad = c
+        i, learner, rest, sums, bad = c
+        buf = rest.replace(items=items)
         learner, buf, m = _update_once(st, hp, beta, jax.random.fold_in(key, i), learner, buf)
         vals = jnp.stack([m[k] for k in _UPDATE_METRICS]).astype(jnp.float32)
-        return i + 1, learner, buf, sums + vals, bad | ~jnp.isfinite(m["loss"])
+        rest = buf.replace(items=None)
+        return i + 1, learner, rest, sums + vals, bad | ~jnp.isfinite(m["loss"])
 
-    init = (jnp.int32(0), r.learner, r.buffer, jnp.zeros((4,), jnp.float32), jnp.bool_(False))
-    _, learner, buf, sums, bad = jax.lax.while_loop(cond, body, init)
-    return r.replace(learner=learner, buffer=buf), sums, bad
+    rest0 = r.buffer.replace(items=None)
+    init = (jnp.int32(0), r.learner, rest0, jnp.zeros((4,), jnp.float32), jnp.bool_(False))
+    _, learner, rest, sums, bad = jax.lax.while_loop(cond, body, init)
+    return r.replace(learner=learner, buffer=rest.replace(items=items)), sums, bad
 
 
 def _n_updates(st: _Static, r: RunnerState, new_decisions: jax.Array):

@@ -267,7 +267,8 @@ def _nan(v: Any) -> float:
     return float("nan") if v is None else float(v)
 
 
-def _as_dict(metrics: Any) -> dict[str, Any]:
+def metrics_as_dict(metrics: Any) -> dict[str, Any]:
+    """A metrics object (mapping, ``as_dict()``, NamedTuple, dataclass) as a plain dict."""
     if isinstance(metrics, Mapping):
         return dict(metrics)
     if hasattr(metrics, "as_dict"):
@@ -283,7 +284,7 @@ def _as_dict(metrics: Any) -> dict[str, Any]:
 
 def eval_episodes(metrics: Any) -> dict[str, np.ndarray]:
     """Canonical per-episode arrays [K, S, E] of an evaluation (known metrics only)."""
-    d = {k: np.asarray(v) for k, v in _as_dict(metrics).items()}
+    d = {k: np.asarray(v) for k, v in metrics_as_dict(metrics).items()}
     out = {}
     for canon, names in EVAL_ALIASES.items():
         for n in names:
@@ -299,7 +300,8 @@ def eval_summary(
     """Per-member and pooled (over seeds) mean ± std of every evaluation metric."""
     eps = eval_episodes(metrics)
     if not eps:
-        raise ValueError(f"no known metric in the evaluation output ({sorted(_as_dict(metrics))})")
+        known = sorted(metrics_as_dict(metrics))
+        raise ValueError(f"no known metric in the evaluation output ({known})")
     k_n, s_n, e_n = next(iter(eps.values())).shape
     members, pooled = [], []
     for k in range(k_n):

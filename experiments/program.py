@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import settings as st
+from experiments.logging_utils import metrics_as_dict
 
 EVAL_SALT = 0x5EED
 FINAL_EVAL = 1 << 30
@@ -83,7 +84,7 @@ class Program:
 
     def run_chunk(self, runner: Any, n_iterations: int) -> tuple[Any, dict[str, np.ndarray]]:
         runner, metrics = self._chunk_fn(n_iterations)(runner)
-        metrics = jax.tree.map(np.asarray, _as_mapping(metrics))
+        metrics = jax.tree.map(np.asarray, metrics_as_dict(metrics))
         return runner, metrics
 
     def eval_keys(self, chunk: int) -> jax.Array:
@@ -99,18 +100,6 @@ class Program:
         return jax.tree.map(lambda x: x[k, s], runner)
 
 
-def _as_mapping(metrics: Any) -> dict[str, Any]:
-    if isinstance(metrics, Mapping):
-        return dict(metrics)
-    if hasattr(metrics, "as_dict"):
-        return dict(metrics.as_dict())
-    if hasattr(metrics, "_asdict"):
-        return dict(metrics._asdict())
-    import dataclasses
-
-    if dataclasses.is_dataclass(metrics):
-        return {f.name: getattr(metrics, f.name) for f in dataclasses.fields(metrics)}
-    return dict(vars(metrics))
 
 
 def nonfinite_members(metrics: Mapping[str, np.ndarray]) -> list[tuple[int, int, int]]:

@@ -100,8 +100,6 @@ class Program:
         return jax.tree.map(lambda x: x[k, s], runner)
 
 
-
-
 def nonfinite_members(metrics: Mapping[str, np.ndarray]) -> list[tuple[int, int, int]]:
     """(k, s, first bad iteration in the chunk) of members whose loss went NaN/inf."""
     if "nonfinite" in metrics:  # the trainer's own flag (loss, gradients, parameters)

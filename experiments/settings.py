@@ -21,11 +21,12 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
-import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from qrainbow_jax.config import parse_value
 
 FORMAT = 1
 ENV_KEYS = ("cells_per_metre", "gamma_primitive", "primitive_steps_per_cell", "n_cubes")
@@ -60,32 +61,12 @@ class ConfigError(ValueError):
 
 
 def parse_scalar(text: str, current: Any, key: str) -> Any:
-    """Parse ``text`` to the type of ``current`` (bool, int, float, tuple of ints, str)."""
-    t = str(text).strip()
+    """Parse ``text`` to the type of ``current`` (see ``config.parse_value``), naming ``key``."""
     try:
-        if isinstance(current, bool):
-            low = t.lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError("expected true/false")
-        if isinstance(current, int):
-            f = float(t)
-            if not f.is_integer():
-                raise ValueError("expected an integer")
-            return int(f)
-        if isinstance(current, float):
-            value = float(t)
-            if not math.isfinite(value):
-                raise ValueError("expected a finite number")
-            return value
-        if isinstance(current, tuple):
-            return tuple(int(x) for x in t.strip("()[] ").split(",") if x.strip())
+        return parse_value(text, current)
     except ValueError as e:
         kind = type(current).__name__
         raise ConfigError(f"malformed value {key}={text!r}: {e} (the field is a {kind})") from None
-    return t
 
 
 def _int_option(name: str, value: Any) -> int:

@@ -350,25 +350,29 @@ def preset(name: str, task: str = "robot", **overrides: Any) -> LearnerConfig:
     return _apply(cfg, {k.replace("__", "."): v for k, v in overrides.items()})
 
 
-def _parse_value(text: str, current: Any) -> Any:
-    t = text.strip()
+def parse_value(text: str, current: Any) -> Any:
+    """Parse ``text`` to the type of ``current`` (bool, int, finite float, tuple of ints, str).
+
+    Raises ValueError saying what was expected; callers add the key's name.
+    """
+    t = str(text).strip()
     if isinstance(current, bool):
         low = t.lower()
         if low in ("1", "true", "yes", "on"):
             return True
         if low in ("0", "false", "no", "off"):
             return False
-        raise ValueError(f"cannot parse {text!r} as a bool")
+        raise ValueError(f"cannot parse {text!r} as a bool (true/false)")
     if isinstance(current, int):
-        try:
-            return int(t)
-        except ValueError:
-            f = float(t)
-            if f.is_integer():
-                return int(f)
-            raise ValueError(f"cannot parse {text!r} as an integer") from None
+        f = float(t)
+        if not f.is_integer():
+            raise ValueError(f"cannot parse {text!r} as an integer")
+        return int(f)
     if isinstance(current, float):
-        return float(t)
+        value = float(t)
+        if not math.isfinite(value):
+            raise ValueError(f"cannot parse {text!r} as a finite number")
+        return value
     if isinstance(current, tuple):
         return tuple(int(x) for x in t.strip("()[] ").split(",") if x.strip())
     return t
@@ -397,7 +401,7 @@ def with_overrides(cfg: LearnerConfig, *assignments: str) -> LearnerConfig:
             raise ValueError(f"override {a!r} must look like key=value")
         key, text = a.split("=", 1)
         key = key.strip()
-        parsed[key] = _parse_value(text, _current(cfg, key))
+        parsed[key] = parse_value(text, _current(cfg, key))
     return _apply(cfg, parsed)
 
 

@@ -1,6 +1,7 @@
 """Time one training chunk of Qrainbow on 4L-SmallEmpty (1 seed, 8 envs) and report ms per update.
 
-Run as ``python -m benchmarks.train_chunk_timing [CAPACITY]`` (default replay capacity 10,000).
+Run as ``python -m benchmarks.train_chunk_timing [CAPACITY [LEARNING_STARTS]]`` (default replay
+capacity 10,000; learning starts after 64 decisions; a huge LEARNING_STARTS times acting alone).
 Compiles and warms up with one 20-iteration chunk past the learning start, then times the next.
 """
 
@@ -18,7 +19,8 @@ from qrainbow_jax import train as T
 cap = int(sys.argv[1]) if len(sys.argv) > 1 else 10000
 env = gridworld.make("4L-SmallEmpty")
 cfg = bench_config(cap)
-cfg = dataclasses.replace(cfg, learning_starts=8 * cfg.n_envs)
+starts = int(sys.argv[2]) if len(sys.argv) > 2 else 8 * cfg.n_envs
+cfg = dataclasses.replace(cfg, learning_starts=starts)
 team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
 tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
 keys, hps = T.make_runs(jax.random.key(1), [tr.default_hparams()], 1)

@@ -319,11 +319,12 @@ def loss_fn(
     bsz = rec.act.shape[0]
     chex.assert_shape(weights, (bsz,))
 
-    # one online forward for (τ_j, τ_{j+1}): the same noise draw serves Q(τ, m) and the argmax
-    obs_both = jnp.concatenate([rec.obs, boot.next_obs], axis=0)
-    q_both, f_both = agent_q(spec, params["agents"], obs_both, key_online)
-    q_online, q_next_online = q_both[:bsz], q_both[bsz:]
-    feats = f_both[:bsz]
+    # the same online noise draw serves Q(τ, m) and the argmax at τ'; the argmax forward is
+    # outside the gradient so its backward pass is never built
+    q_online, feats = agent_q(spec, params["agents"], rec.obs, key_online)
+    q_next_online, _ = agent_q(
+        spec, jax.lax.stop_gradient(params["agents"]), boot.next_obs, key_online
+    )
     q_next_target, f_next_target = agent_q(spec, target_params["agents"], boot.next_obs, key_target)
 
     done_next = boot.done_next if cfg.async_macro else jnp.ones_like(boot.done_next)

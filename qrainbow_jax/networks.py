@@ -39,6 +39,10 @@ on a 4× coarser grid and the full-resolution map is produced by a pixel-shuffle
     decoder: ReLU(Dense 32→32 (trunk) + skip) → A = 1×1 (noisy) conv 32 → 16·C_a·K, rearranged
            depth-to-space to C_a × S × S (sub-pixel convolution, as in ESPCN)
     dueling V: MLP 32 → 32 → K on the pooled features.
+Every convolution is a ``MatmulConv`` (patches + one matrix product; the same parameters as
+``nn.Conv``): inside the trainer's update loop XLA:CPU computes ``nn.Conv``'s kernel gradient
+15x slower than alone (``python -m benchmarks.conv_in_loop``: 252 vs 12 ms for 128 maps), the
+matrix product's at the same speed in and out of loops (16.5 ms).
 26 881 parameters (C = 5 input channels, C_a = 2), ~0.9 M multiply-adds per 24×24 map (the
 spec's reference ResNet-18 FCN on 96×96 maps: ~300× more). Timing: ``pytest -m slow -s
 tests/test_networks.py -k timing`` (batch 32 × 4 agents × 24×24×5, jit, 2 shared CPU cores):
@@ -55,6 +59,62 @@ import jax.numpy as jnp
 
 from qrainbow_jax.heads import MapQHead, VectorQHead
 from qrainbow_jax.noisy import NOISE_RNG
+
+
+def _same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """XLA's "SAME" padding (low, high) of one spatial axis."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+class MatmulConv(nn.Module):
+    """A 2-D convolution written as patch extraction + one matrix product.
+
+    Same parameters (``kernel`` f32[kh, kw, C_in, C_out], ``bias``), initialisation and outputs
+    as ``nn.Conv`` with the same settings, but XLA:CPU differentiates it far faster inside
+    compiled loops: there the kernel gradient of ``lax.conv_general_dilated`` runs 15-40x slower
+    than on its own (``python -m benchmarks.conv_in_loop``), while a dot's gradient does not.
+
+    ``__call__(x: f32[..., H, W, C_in]) -> f32[..., H', W', C_out]``.
+    """
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: int = 1
+    padding: str = "SAME"  # or "VALID"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        (kh, kw), s = self.kernel_size, self.strides
+        h, w, c = x.shape[-3:]
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (kh, kw, c, self.features), jnp.float32
+        )
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        if self.padding == "SAME":
+            pads = [(0, 0)] * (x.ndim - 3) + [
+                _same_padding(h, kh, s),
+                _same_padding(w, kw, s),
+                (0, 0),
+            ]
+            x = jnp.pad(x, pads)
+        elif self.padding != "VALID":
+            raise ValueError(f"MatmulConv.padding must be 'SAME' or 'VALID', got {self.padding!r}")
+        hp, wp = x.shape[-3], x.shape[-2]
+        oh, ow = (hp - kh) // s + 1, (wp - kw) // s + 1
+        if (kh, kw) == (s, s) and (hp, wp) == (oh * s, ow * s):  # non-overlapping patches
+            lead = x.shape[:-3]
+            x = x.reshape(*lead, oh, s, ow, s, c)
+            x = jnp.moveaxis(x, -4, -3).reshape(*lead, oh, ow, s * s * c)
+            return x @ kernel.reshape(kh * kw * c, self.features) + bias
+        cols = [
+            x[..., di : di + (oh - 1) * s + 1 : s, dj : dj + (ow - 1) * s + 1 : s, :]
+            for di in range(kh)
+            for dj in range(kw)
+        ]
+        patches = jnp.concatenate(cols, axis=-1)  # [..., oh, ow, kh·kw·C] in kernel order
+        return patches @ kernel.reshape(kh * kw * c, self.features) + bias
 
 
 class QMapNet(nn.Module):
@@ -74,11 +134,11 @@ class QMapNet(nn.Module):
         s1, s2, bl, w = obs.shape[-3], obs.shape[-2], self.block, self.width
         if s1 % bl or s2 % bl:
             raise ValueError(f"QMapNet needs map sides divisible by {bl}, got {(s1, s2)}")
-        patches = nn.Conv(2 * w, (bl, bl), strides=bl, padding="VALID", name="patch")(obs)
+        patches = MatmulConv(2 * w, (bl, bl), strides=bl, padding="VALID", name="patch")(obs)
         x, skip = patches[..., :w], patches[..., w:]  # [..., S/bl, S/bl, w] each
         x = nn.relu(x)
-        x = nn.relu(nn.Conv(w, (3, 3), name="conv1")(x))
-        x = nn.relu(nn.Conv(w, (3, 3), name="conv2")(x))
+        x = nn.relu(MatmulConv(w, (3, 3), name="conv1")(x))
+        x = nn.relu(MatmulConv(w, (3, 3), name="conv2")(x))
         features = jnp.mean(x, axis=(-3, -2))
         u = nn.relu(nn.Dense(w, name="decode")(x) + skip)
         head = MapQHead(
@@ -212,7 +272,7 @@ class StateEncoder(nn.Module):
         if self.kind != "map":
             raise ValueError(f"StateEncoder.kind must be 'map' or 'vector', got {self.kind!r}")
         bl = self.block
-        x = nn.Conv(self.width, (bl, bl), strides=bl, padding="VALID", name="patch")(state)
-        x = nn.relu(nn.Conv(self.width, (3, 3), strides=2, name="conv")(nn.relu(x)))
+        x = MatmulConv(self.width, (bl, bl), strides=bl, padding="VALID", name="patch")(state)
+        x = nn.relu(MatmulConv(self.width, (3, 3), strides=2, name="conv")(nn.relu(x)))
         x = x.reshape(*state.shape[:-3], -1)
         return nn.relu(nn.Dense(self.embed_dim or 64, name="fc")(x))

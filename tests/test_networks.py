@@ -12,6 +12,7 @@ import pytest
 from qrainbow_jax.heads import depth_to_space, dueling_combine
 from qrainbow_jax.networks import (
     GRUAgent,
+    MatmulConv,
     MLPAgent,
     QMapNet,
     StateEncoder,
@@ -328,3 +329,39 @@ def test_qmapnet_timing():
     t_fwd, t_bwd = best_ms(fwd), best_ms(grad)
     print(f"QMapNet params={n_params} fwd={t_fwd:.2f} ms fwd+bwd={t_bwd:.2f} ms")
     assert t_fwd < 50 and t_bwd < 200
+
+
+@pytest.mark.parametrize(
+    "shape, features, kernel, stride, padding",
+    [
+        ((24, 24, 5), 64, 4, 4, "VALID"),  # QMapNet's patch embedding
+        ((6, 6, 32), 32, 3, 1, "SAME"),  # its trunk
+        ((3, 6, 32), 32, 3, 2, "SAME"),  # the state encoder's strided conv
+        ((7, 5, 3), 8, 3, 2, "SAME"),  # odd sizes: asymmetric SAME padding
+        ((9, 8, 2), 4, 2, 3, "VALID"),  # stride > kernel
+    ],
+)
+def test_matmul_conv_equals_flax_conv(shape, features, kernel, stride, padding):
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.key(0), (2, 3, *shape))
+    ref = nn.Conv(features, (kernel, kernel), strides=stride, padding=padding)
+    mine = MatmulConv(features, (kernel, kernel), strides=stride, padding=padding)
+    p_ref, p_mine = ref.init(jax.random.key(1), x), mine.init(jax.random.key(1), x)
+    same = jax.tree.map(lambda a, b: np.array_equal(a, b), p_ref, p_mine)
+    assert all(jax.tree.leaves(same)), "same parameter shapes and initial values"
+    p_ref = jax.tree.map(lambda a: a + 0.1 * jax.random.normal(jax.random.key(3), a.shape), p_ref)
+    y_ref, y_mine = ref.apply(p_ref, x), mine.apply(p_ref, x)
+    assert y_ref.shape == y_mine.shape
+    np.testing.assert_allclose(y_mine, y_ref, rtol=1e-5, atol=1e-5)
+    w = jax.random.normal(jax.random.key(4), y_ref.shape)
+    gr = jax.grad(lambda p: (ref.apply(p, x) * w).sum())(p_ref)
+    gm = jax.grad(lambda p: (mine.apply(p, x) * w).sum())(p_ref)
+    for a, b in zip(jax.tree.leaves(gr), jax.tree.leaves(gm), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
+
+
+def test_matmul_conv_rejects_unknown_padding():
+    x = jnp.ones((1, 6, 6, 2))
+    with pytest.raises(ValueError, match="'SAME' or 'VALID'.*'FULL'"):
+        MatmulConv(4, (3, 3), padding="FULL").init(jax.random.key(0), x)

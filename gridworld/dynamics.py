@@ -108,8 +108,8 @@ def _stop_index(st: EnvStatic, path: jax.Array, length: jax.Array, target: jax.A
 
 
 def pick_cells(st: EnvStatic, pos: jax.Array, head: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Cells hit by the pick-up ray, i32[N, 2, 2], and which slots exist, bool[N, 2]."""
-    k = jnp.asarray(st.pick_k)[jnp.arange(st.n_robots), head]  # [N, 2]
+    """Cells hit by the pick-up ray, i32[N, K, 2], and which slots exist, bool[N, K]."""
+    k = jnp.asarray(st.pick_k)[jnp.arange(st.n_robots), head]  # [N, K]
     cells = pos[:, None, :] + k[..., None] * DELTAS[head][:, None, :]
     return cells, k >= 0
 
@@ -117,7 +117,7 @@ def pick_cells(st: EnvStatic, pos: jax.Array, head: jax.Array) -> tuple[jax.Arra
 def pickable(st: EnvStatic, state: State, pos: jax.Array, head: jax.Array):
     """(has bool[N], cube i32[N]): first free cube hit by the pick-up ray from pose (pos, head)."""
     cells, ok = pick_cells(st, pos, head)
-    match = free_cube_at(state, cells) & ok[..., None]  # [N, 2, M]
+    match = free_cube_at(state, cells) & ok[..., None]  # [N, K, M]
     first = jnp.argmax(match.any(axis=-1), axis=-1)  # nearer slot first
     hit = jnp.take_along_axis(match, first[:, None, None], axis=1)[:, 0]  # [N, M]
     return hit.any(axis=-1), jnp.argmax(hit, axis=-1).astype(jnp.int32)
@@ -196,16 +196,80 @@ def leading_cell(st: EnvStatic, state: State, pos: jax.Array, head: jax.Array) -
     return jnp.where((state.carrying >= 0)[:, None], carry, front)
 
 
-def push_run(st, params, state, lead, head):
-    """(run i32[N], ok bool[N]): free cubes in a row from ``lead`` along heading (0..3), and
-    whether they can all move one cell (a 4th cube, an obstacle or the wall blocks)."""
+def _open(st, params, variant, cube_pos, free, rc):
+    """bool[...]: cells rc i32[..., 2] are in the room, no obstacle and hold no free cube."""
+    cube = (jnp.all(cube_pos == rc[..., None, :], axis=-1) & free).any(axis=-1)
+    return ~blocked_cell(st, params, variant, rc) & ~cube
+
+
+def push_one(st, params, variant, cube_pos, free, lead, head):
+    """What a robot whose leading cell is ``lead`` i32[2] (after a move along ``head``) does to
+    the free cubes (``free`` bool[M]; cube cells ``cube_pos`` i32[M, 2]).
+
+    Rules (gridworld/README.md, "Pushing"): the run of 1-3 cubes from ``lead`` moves one cell
+    along the heading when the cell beyond is open; a single cube whose way is blocked slides
+    to the one open cell 45 degrees to either side (so a cube pushed diagonally into a wall
+    slides along it, one pushed straight into a flat wall stops); on straight headings a cube
+    beside the leading cell that lies against an obstacle on its far side is dragged along
+    (the robot's edge slides it along the wall). Returns (disp i32[M, 2] each cube's move,
+    ok bool[] nothing blocks the robot)."""
+    d = DELTAS[head]
     ks = jnp.arange(4)
-    cells = lead[:, None, :] + ks[None, :, None] * DELTAS[head][:, None, :]  # [N, 4, 2]
-    occ = free_cube_at(state, cells).any(axis=-1)  # [N, 4]
-    run = jnp.cumprod(occ.astype(jnp.int32), axis=1).sum(axis=1)  # 0..4
-    beyond = lead + step_delta(st, jnp.minimum(run, 3), head)
-    ok = (run == 0) | ((run < 4) & ~blocked_cell(st, params, state.variant, beyond))
-    return run, ok
+    cells = lead[None, :] + ks[:, None] * d[None, :]  # [4, 2]
+    match = jnp.all(cube_pos[None] == cells[:, None], axis=-1) & free[None]  # [4, M]
+    run = jnp.cumprod(match.any(axis=1).astype(jnp.int32)).sum()  # 0..4
+    beyond = lead + jnp.minimum(run, 3) * d
+    beyond_open = ~blocked_cell(st, params, variant, beyond)
+    straight = (run > 0) & (run < 4) & beyond_open
+    d_l, d_r = DELTAS[(head + 1) % 8], DELTAS[(head + 7) % 8]
+    open_l = _open(st, params, variant, cube_pos, free, lead + d_l)
+    open_r = _open(st, params, variant, cube_pos, free, lead + d_r)
+    slide = (run == 1) & ~beyond_open & (open_l != open_r)
+    in_run = (match & (ks < run)[:, None]).any(axis=0)  # [M]
+    step = jnp.where(straight, d, jnp.where(open_l, d_l, d_r))
+    disp = jnp.where((in_run & (straight | slide))[:, None], step[None, :], 0)
+    ok = (run == 0) | straight | slide
+    # the robot's edge drags wall-side cubes beside its leading cell (straight headings only)
+    nrm = jnp.stack([DELTAS[(head + 2) % 8], DELTAS[(head + 6) % 8]])  # [2, 2]
+    side = lead[None, :] + nrm  # [2, 2]
+    side_cube = jnp.all(cube_pos[None] == side[:, None], axis=-1) & free[None]  # [2, M]
+    pinned = blocked_cell(st, params, variant, side + nrm) & (head % 2 == 0)
+    has = side_cube.any(axis=1) & pinned  # [2]
+    ahead_open = _open(st, params, variant, cube_pos, free, side + d[None, :])
+    # ahead blocked (a corner fillet): the 45-degree slide, towards the robot's path only
+    # when the leading cell pushes nothing (the far-side cell is the wall)
+    into_path = (run == 0) & _open(st, params, variant, cube_pos, free, lead + d)
+    via_path = has & ~ahead_open & into_path
+    via_path = via_path & ~jnp.array([False, True]) | (via_path & ~via_path[::-1])  # one cube
+    go = has & (ahead_open | via_path)
+    side_step = jnp.where(ahead_open[:, None], d[None, :], d[None, :] - nrm)  # [2, 2]
+    side_go = side_cube & go[:, None]  # [2, M]
+    side_disp = (side_go[..., None] * side_step[:, None, :]).sum(axis=0)  # [M, 2]
+    disp = disp + side_disp.astype(jnp.int32)
+    ok = ok & ~(has & ~go).any()
+    return disp, ok
+
+
+def kept_cube(st: EnvStatic, state: State) -> jax.Array:
+    """i32[N]: the cube an armed end-effector action (channel 1 of a hooked robot that can use
+    it) is going for, found from the planned final pose, else M. The robot does not push it,
+    so it can take it from any of the 8 headings (a diagonal arrival puts it at the front)."""
+    tid = jnp.asarray(st.type_id)
+    r = jnp.arange(st.n_robots)
+    can = (tid != C.PUSHING) & ~((tid == C.LIFTING) & (state.carrying >= 0))
+    can = can & state.active & state.armed & (state.channel == 1)
+    stop_cell = state.path[r, state.path_stop]
+    face = heading_towards(
+        stop_cell, state.target, heading_towards(state.pos, stop_cell, state.head)
+    )
+    has, cube = pickable(st, state, stop_cell, face)
+    return jnp.where(can & has, cube, st.n_cubes).astype(jnp.int32)
+
+
+def _free_for(st: EnvStatic, state: State, keep: jax.Array) -> jax.Array:
+    """bool[N, M]: the free cubes each robot pushes (all but its kept cube)."""
+    free = state.cube_status == C.CUBE_FREE
+    return free[None, :] & (jnp.arange(st.n_cubes)[None, :] != keep[:, None])
 
 
 def _robot_conflicts(st: EnvStatic, pos: jax.Array, new: jax.Array, mv: jax.Array):
@@ -253,7 +317,10 @@ def move_robots(st: EnvStatic, params: EnvParams, state: State):
     new = jnp.where(try_move[:, None], nxt, state.pos)
     hit_obs = try_move & _body_hits_obstacle(st, params, state, new, head)
     lead = leading_cell(st, state, new, head)
-    _, push_ok = push_run(st, params, state, lead, head)
+    keep = kept_cube(st, state)
+    _, push_ok = jax.vmap(
+        lambda f, ld, h: push_one(st, params, state.variant, state.cube_pos, f, ld, h)
+    )(_free_for(st, state, keep), lead, head)
     blocked = try_move & ~hit_obs & ~push_ok
     mv, hit_rob = _robot_conflicts(st, state.pos, new, try_move & ~hit_obs & ~blocked)
     pos = jnp.where(mv[:, None], new, state.pos)
@@ -270,23 +337,16 @@ def move_robots(st: EnvStatic, params: EnvParams, state: State):
 
 
 def push_cubes(st: EnvStatic, params: EnvParams, state: State, moved: jax.Array) -> State:
-    """Robots that moved push the run of free cubes at their leading cell one cell ahead
-    (robots in index order, each seeing the pushes of the previous ones)."""
+    """Robots that moved push cubes (``push_one``) in index order, each seeing the pushes of
+    the previous ones."""
     lead = leading_cell(st, state, state.pos, state.head)
-    ks = jnp.arange(4)
-    free = state.cube_status == C.CUBE_FREE
+    free = _free_for(st, state, kept_cube(st, state))
 
     def body(i, cube_pos):
-        d = DELTAS[state.head[i]]
-        cells = lead[i][None, :] + ks[:, None] * d[None, :]  # [4, 2]
-        match = jnp.all(cube_pos[None] == cells[:, None], axis=-1) & free[None]  # [4, M]
-        run = jnp.cumprod(match.any(axis=1).astype(jnp.int32)).sum()
-        beyond = lead[i] + jnp.minimum(run, 3) * d
-        ok = (run < 4) & ~blocked_cell(st, params, state.variant, beyond)
-        go = (match & (ks < run)[:, None]).any(axis=0) & moved[i] & ok
-        return cube_pos + jnp.where(go[:, None], d[None, :], 0)
+        disp, ok = push_one(st, params, state.variant, cube_pos, free[i], lead[i], state.head[i])
+        return cube_pos + jnp.where(moved[i] & ok, disp, 0)
 
-    # sequential over robots (each sees the previous pushes); skipped when nobody moved
+    # skipped when nobody moved
     cube_pos = jax.lax.cond(
         moved.any(),
         lambda c: jax.lax.fori_loop(0, st.n_robots, body, c),

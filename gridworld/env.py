@@ -29,11 +29,13 @@ def _ks(length_m: float, res: int, lo: int = 1) -> np.ndarray:
 
 
 def _pick_ks(ee: float, res: int) -> np.ndarray:
-    """i32[8, 3] cells whose centre lies within the pick-up ray's reach (-1 = unused slot)."""
-    out = np.full((8, 3), -1, np.int32)
-    lo, hi = ee * res, (ee + C.PICKUP_RAY + C.CUBE_SIZE / 2) * res
+    """i32[8, 4] cells hit by the pick-up ray (-1 = unused slot): from the front cell (a cube
+    there, reached by a final turn or a diagonal arrival, counts) to the ray's reach."""
+    out = np.full((8, 4), -1, np.int32)
+    front = _ks(ee, res)
+    hi = (ee + C.PICKUP_RAY + C.CUBE_SIZE / 2) * res
     for h, ln in enumerate(C.HEADING_LENGTH):
-        ks = [k for k in range(1, 4 * res) if lo <= k * ln <= hi][:3]
+        ks = [k for k in range(int(front[h]), 4 * res) if k * ln <= hi][:4]
         if not ks:
             ks = [max(1, int(np.floor((ee + C.STANDOFF_EXTRA) * res / ln + 0.5)))]
         out[h, : len(ks)] = ks
@@ -158,6 +160,7 @@ class GridWorld:
         self.default_params = build_params(self.static, radii, variants, gamma_primitive)
         self._inv_crop = np.asarray(self.default_params.inv_crop)
         self._observe_new_jit = jax.jit(self.observe_new)  # place(): one program, not eager ops
+        self._reset_where = _make_reset_where(self)
 
     # ----- static structure -------------------------------------------------------------
     @property
@@ -227,18 +230,16 @@ class GridWorld:
         the episode ends, observe, auto-reset. Returns (obs, state, reward f32[N],
         terminated bool[], truncated bool[], info).
 
-        The reset is a ``lax.cond``: un-vmapped it is only built when the episode ends; under
-        ``vmap`` both branches run for every env (use ``batched_step`` for batches)."""
+        The reset is a ``lax.cond``: un-vmapped it is only built when the episode ends. Under
+        ``vmap`` a custom batching rule (``_make_reset_where``) builds fresh episodes only for
+        the envs that ended (same result as the ``lax.cond`` per env, without running the reset
+        of every env at every step)."""
         k_plan, k_reset = jax.random.split(key)
         obs, state, reward, terminated, truncated, info = self.step_env(
             k_plan, state, actions, params
         )
         info["final_observation"] = obs
-        obs, state = jax.lax.cond(
-            terminated | truncated,
-            lambda: self.reset(k_reset, params),
-            lambda: (obs, state),
-        )
+        obs, state = self._reset_where(terminated | truncated, k_reset, params, obs, state)
         return obs, state, reward, terminated, truncated, info
 
     def step_env(self, key: jax.Array, state: State, actions: jax.Array, params: EnvParams):
@@ -326,6 +327,56 @@ def _run_until_decision(st: EnvStatic, params: EnvParams, state: State):
     )
     s, ended, tr, trd, _, dur, dl = jax.lax.while_loop(cond, body, init)
     return state.replace(**s), ended, tr, trd, dur, dl
+
+
+def _make_reset_where(env: GridWorld):
+    """``reset_where(done bool[], key, params, obs, state) -> (obs, state)``: ``env.reset(key,
+    params)`` when ``done``, else ``(obs, state)`` (a ``lax.cond``).
+
+    Batching rule (``jax.custom_batching.custom_vmap``): under ``vmap`` over B envs, instead
+    of the select both ``lax.cond`` branches turn into, the ended envs are reset in chunks of
+    ``default_n_reset(B)`` (a ``while_loop`` that takes the first ended envs not yet reset,
+    resets them with their own keys and scatters them back), so a step in which k envs end
+    costs ceil(k / chunk) chunked resets instead of B resets. Each env's result is exactly
+    the per-env ``lax.cond``'s."""
+
+    def one(done, key, params, obs, state):
+        return jax.lax.cond(done, lambda: env.reset(key, params), lambda: (obs, state))
+
+    f = jax.custom_batching.custom_vmap(one)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, *args):
+        def bcast(tree, flags):
+            return jax.tree.map(
+                lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+                tree,
+                flags,
+            )
+
+        done, key, params, obs, state = args
+        if any(jax.tree.leaves(in_batched[2])):  # per-env tables: plain vmap of the cond
+            out = jax.vmap(one)(*[bcast(a, b) for a, b in zip(args, in_batched, strict=True)])
+            return out, jax.tree.map(lambda _: True, out)
+        done, key = bcast(done, in_batched[0]), bcast(key, in_batched[1])
+        obs, state = bcast(obs, in_batched[3]), bcast(state, in_batched[4])
+        chunk = min(axis_size, default_n_reset(axis_size))
+
+        def body(carry):
+            left, obs, state = carry
+            idx = jnp.nonzero(left, size=chunk, fill_value=axis_size)[0]  # i32[chunk]
+            safe = jnp.minimum(idx, axis_size - 1)
+            obs_r, state_r = jax.vmap(env.reset, in_axes=(0, None))(key[safe], params)
+            put = lambda a, r: a.at[idx].set(r, mode="drop")  # noqa: E731
+            obs = jax.tree.map(put, obs, obs_r)
+            state = jax.tree.map(put, state, state_r)
+            return left.at[idx].set(False, mode="drop"), obs, state
+
+        _, obs, state = jax.lax.while_loop(lambda c: c[0].any(), body, (done, obs, state))
+        out = (obs, state)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f
 
 
 def default_n_reset(n_envs: int) -> int:

@@ -52,12 +52,16 @@ ESCAPE_CELLS = 5  # an escaping robot drives to a random cell at most this far a
 
 
 def random_policy(key: jax.Array, obs: Any, state: Any, env: Any) -> jax.Array:
-    """Uniform over each robot's legal actions (``obs.action_mask`` bool[N, A]) → i32[N]."""
+    """Uniform over each robot's legal actions (``obs.action_mask`` bool[N, A]) → i32[N].
+
+    One uniform draw per robot picks the k-th legal index (a running count over the mask),
+    instead of a categorical over N·A logits (an order of magnitude cheaper on CPU)."""
     del state, env
     mask = obs.action_mask
-    logits = jnp.where(mask, 0.0, -jnp.inf)
-    keys = jax.random.split(key, mask.shape[0])
-    return jax.vmap(jax.random.categorical)(keys, logits).astype(jnp.int32)
+    count = jnp.cumsum(mask.astype(jnp.int32), axis=-1)  # [N, A]
+    u = jax.random.uniform(key, mask.shape[:-1])
+    k = jnp.minimum(jnp.floor(u * count[..., -1]).astype(jnp.int32), count[..., -1] - 1)
+    return jnp.argmax(count > k[..., None], axis=-1).astype(jnp.int32)
 
 
 @struct.dataclass
@@ -78,6 +82,9 @@ class Truth:
         view is taken in ``_plan_robot``).
       field: f32[N, H, W] shortest-path metres to the receptacle in each robot's C-space.
       deliver: bool[H, W] cells that pass the receptacle test.
+      push_field: f32[N, H, W] cells a cube pushed by robot i still has to travel (inf: stuck).
+      push_move: i32[N, H, W, 3] robot i's best push of a cube there: heading d, heading n of
+        the wall it is dragged along (-1: a plain push), cells the same push repeats.
     """
 
     robot_rc: jax.Array
@@ -92,6 +99,8 @@ class Truth:
     free_cell: jax.Array
     field: jax.Array
     deliver: jax.Array
+    push_field: jax.Array
+    push_move: jax.Array
 
 
 def _grid_shape(env: Any, n: int) -> tuple[int, int]:
@@ -115,8 +124,93 @@ def _robot_classes(env: Any) -> np.ndarray:
     return np.zeros(len(env.robot_types), dtype=np.int32)
 
 
+def _push_tables(free: np.ndarray, obstacle: np.ndarray, deliver: np.ndarray):
+    """Host Dijkstra of a cube's way home under the env's push rules, for one robot C-space.
+
+    ``free``, ``obstacle``, ``deliver``: bool[H, W]. Moves of a cube at c along heading d:
+    a push (robot origin at c - 2d, then c - d, both free; the cube goes to c + d when that is
+    no obstacle, else slides to the one open cell 45 degrees to a side) or, on
+    straight headings, a drag along a wall (the cube lies against an obstacle at c + n; the
+    robot drives past at c - n - 2d, c - n - d; the cube goes to c + d, or at a corner fillet
+    to c - n + d). Cost = cells moved. Returns (field f32[H, W] cost to a delivering cell,
+    inf when stuck; move i32[H, W, 3] best (heading of d, heading of n or -1, cells the same
+    move repeats along the way home))."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    h, w = free.shape
+    d8 = C.HEADING_DELTAS
+    room = lambda r, c: 0 <= r < h and 0 <= c < w  # noqa: E731
+    open_ = lambda r, c: room(r, c) and not obstacle[r, c]  # noqa: E731
+    ok = lambda r, c: room(r, c) and bool(free[r, c])  # noqa: E731
+    edges = []  # (src, dst, cost, d, n)
+    for r in range(h):
+        for c in range(w):
+            if obstacle[r, c] or deliver[r, c]:
+                continue
+            for k, (dr, dc) in enumerate(d8):
+                step = float(np.hypot(dr, dc))
+                if ok(r - 2 * dr, c - 2 * dc) and ok(r - dr, c - dc):
+                    if open_(r + dr, c + dc):
+                        edges.append((r * w + c, (r + dr) * w + c + dc, step, k, -1))
+                    else:  # the one open cell 45 degrees to a side (slides along a wall)
+                        sides = [d8[(k + 1) % 8], d8[(k + 7) % 8]]
+                        to = [(r + a, c + b) for a, b in sides if open_(r + a, c + b)]
+                        if len(to) == 1:
+                            edges.append((r * w + c, to[0][0] * w + to[0][1], 2.0, k, -1))
+                if k % 2:
+                    continue
+                for kn in ((k + 2) % 8, (k + 6) % 8):
+                    nr, nc = d8[kn]
+                    if open_(r + nr, c + nc):
+                        continue  # not against an obstacle on that side
+                    lr, lc = r - nr, c - nc  # the robot's leading cell beside the cube
+                    if not (ok(lr - 2 * dr, lc - 2 * dc) and ok(lr - dr, lc - dc)):
+                        continue
+                    if open_(r + dr, c + dc):
+                        edges.append((r * w + c, (r + dr) * w + c + dc, 1.0, k, kn))
+                    elif open_(lr + dr, lc + dc):
+                        edges.append((r * w + c, (lr + dr) * w + lc + dc, 1.5, k, kn))
+    n = h * w
+    e = np.array(edges, np.float64).reshape(-1, 5)
+    src, dst = e[:, 0].astype(int), e[:, 1].astype(int)
+    graph = coo_matrix((e[:, 2], (dst, src)), shape=(n, n)).tocsr()  # reversed edges
+    homes = np.flatnonzero(deliver.ravel())
+    field = np.full(n, np.inf)
+    if len(homes) and len(e):
+        field = dijkstra(graph, indices=homes, min_only=True)
+    move = np.full((n, 3), -1, np.int32)
+    best = np.full(n, np.inf)
+    for a, b, cost, k, kn in zip(src, dst, e[:, 2], e[:, 3], e[:, 4], strict=True):
+        if cost + field[b] < best[a] - 1e-9 and np.isfinite(field[b]):
+            best[a] = cost + field[b]
+            move[a] = (int(k), int(kn), int(b))
+    run = np.zeros(n, np.int32)
+    for a in np.argsort(field):  # nearer home first, so run[b] is final when a reads it
+        k, kn, b = move[a]
+        if k < 0:
+            continue
+        straight_on = b - a == d8[k][0] * w + d8[k][1]  # not a corner slide
+        same = straight_on and move[b, 0] == k and move[b, 1] == kn
+        run[a] = 1 + (run[b] if same else 0)
+    move[:, 2] = run
+    return field.reshape(h, w).astype(np.float32), move.reshape(h, w, 3)
+
+
+_TABLES: dict[int, tuple[Any, dict[str, np.ndarray]]] = {}
+
+
 def _static_tables(env: Any) -> dict[str, np.ndarray]:
-    """Host-side constants from ``env.default_params`` (small tables only)."""
+    """Host-side constants from ``env.default_params`` (small tables only; cached per env)."""
+    hit = _TABLES.get(id(env))
+    if hit is not None and hit[0] is env:
+        return hit[1]
+    tab = _build_tables(env)
+    _TABLES[id(env)] = (env, tab)
+    return tab
+
+
+def _build_tables(env: Any) -> dict[str, np.ndarray]:
     params = env.default_params
     obstacle = np.asarray(params.obstacle)
     h, w = _grid_shape(env, obstacle.shape[-1])
@@ -128,8 +222,18 @@ def _static_tables(env: Any) -> dict[str, np.ndarray]:
             centre[v] = (rr[deliver[v]].mean(), cc[deliver[v]].mean())
     field = np.asarray(params.recep_field, dtype=np.float32).reshape(-1, deliver.shape[0], h, w)
     free = np.asarray(params.free).reshape(-1, deliver.shape[0], h, w)
+    obstacle = obstacle.reshape(-1, h, w)
+    classes = _robot_classes(env)
+    pf = np.full((len(classes), deliver.shape[0], h, w), np.inf, np.float32)
+    pm = np.full((len(classes), deliver.shape[0], h, w, 3), -1, np.int32)
+    for i, kind in enumerate(env.robot_types):
+        if kind == "pushing":
+            for v in range(deliver.shape[0]):
+                pf[i, v], pm[i, v] = _push_tables(free[classes[i], v], obstacle[v], deliver[v])
     return {
-        "free": free[_robot_classes(env)],  # [N, V, H, W] each robot's configuration space
+        "push_field": pf,  # [N, V, H, W] cells a pushed cube still has to go (inf: stuck)
+        "push_move": pm,  # [N, V, H, W, 3] best push: heading, wall side heading, repeats
+        "free": free[classes],  # [N, V, H, W] each robot's configuration space
         "centre": centre,
         "deliver": deliver,
         "field": field[_robot_classes(env)],  # [N, V, H, W]
@@ -153,6 +257,8 @@ def ground_truth(obs: Any, state: Any, env: Any) -> Truth:
         free_cell=jnp.asarray(tab["free"])[:, v],
         field=jnp.asarray(tab["field"])[:, v],
         deliver=jnp.asarray(tab["deliver"])[v],
+        push_field=jnp.asarray(tab["push_field"])[:, v],
+        push_move=jnp.asarray(tab["push_move"])[:, v],
     )
 
 
@@ -247,43 +353,21 @@ def _hooked_target(t: Truth, i: int, cube: jax.Array, allowed_dirs: jax.Array, d
     return jnp.where(ready, cube, target), ready
 
 
-PUSH_MAX_CELLS = 12  # longest straight push considered, in cells
+def _push_moves(t: Truth, i: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Best push of every cube for pushing robot ``i``, read from its push tables.
 
-
-def _push_moves(t: Truth, i: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Best straight push of every cube for pushing robot ``i``.
-
-    For each cube and each of the 8 moves d, the cube can slide m cells while every cell it
-    enters stays where a robot can still reach it (configuration space) or delivers it (then it
-    stops). The push with the largest drop of the shortest-path distance to the receptacle is
-    kept. Returns (d f32[M, 2], m f32[M], pushable bool[M]).
-    """
+    Returns (v f32[M, 2] the cell the robot's front drives into first: the cube, or for a drag
+    along a wall the cell beside it; d f32[M, 2] the driving move; m f32[M] cells to push on;
+    pushable bool[M] the cube has a way home)."""
     h, w = t.free_cell.shape
-    d8 = jnp.asarray(C.HEADING_DELTAS, jnp.float32)  # [8, 2]
-    ks = jnp.arange(1, PUSH_MAX_CELLS + 1, dtype=jnp.float32)
-    cells = t.cube_rc[:, None, None, :] + ks[None, None, :, None] * d8[None, :, None, :]
-    r = jnp.clip(cells[..., 0].astype(jnp.int32), 0, h - 1)
-    c = jnp.clip(cells[..., 1].astype(jnp.int32), 0, w - 1)
-    inside = (cells[..., 0] >= 0) & (cells[..., 0] < h) & (cells[..., 1] >= 0)
-    inside = inside & (cells[..., 1] < w)
-    home = inside & t.deliver[r, c]
-    ok = inside & (t.free_cell[r, c] | home)
-    # Slide while ok, and stop on the first delivering cell.
-    before_home = jnp.cumsum(home, axis=-1) - home == 0
-    run = jnp.cumprod(ok & before_home, axis=-1).sum(-1)  # [M, 8]
-    m = run.astype(jnp.float32)
-    end = t.cube_rc[:, None, :] + m[..., None] * d8[None]
-    er = jnp.clip(end[..., 0].astype(jnp.int32), 0, h - 1)
-    ec = jnp.clip(end[..., 1].astype(jnp.int32), 0, w - 1)
-    cr = jnp.clip(t.cube_rc[:, 0].astype(jnp.int32), 0, h - 1)
-    cc = jnp.clip(t.cube_rc[:, 1].astype(jnp.int32), 0, w - 1)
-    field = t.field[i]
-    gain = field[cr, cc][:, None] - jnp.where(t.deliver[er, ec], -1.0, field[er, ec])
-    behind = _inside(t.free_cell, t.cube_rc[:, None, :] - 2.0 * d8[None])
-    gain = jnp.where(behind & (run >= 1), gain, -jnp.inf)
-    best = jnp.argmax(gain, axis=-1)
-    pick = jnp.take_along_axis(gain, best[:, None], -1)[:, 0]
-    return d8[best], jnp.take_along_axis(m, best[:, None], -1)[:, 0], pick > 0.01
+    r = jnp.clip(jnp.round(t.cube_rc[:, 0]).astype(jnp.int32), 0, h - 1)
+    c = jnp.clip(jnp.round(t.cube_rc[:, 1]).astype(jnp.int32), 0, w - 1)
+    move = t.push_move[i, r, c]  # [M, 3]
+    d8 = jnp.asarray(C.HEADING_DELTAS, jnp.float32)
+    d = d8[jnp.maximum(move[:, 0], 0)]
+    side = jnp.where((move[:, 1] >= 0)[:, None], d8[jnp.maximum(move[:, 1], 0)], 0.0)
+    pushable = jnp.isfinite(t.push_field[i, r, c]) & (move[:, 0] >= 0)
+    return t.cube_rc - side, d, jnp.maximum(move[:, 2], 1).astype(jnp.float32), pushable
 
 
 def _push_target(t: Truth, i: int, cube: jax.Array, d: jax.Array, m: jax.Array) -> jax.Array:
@@ -311,10 +395,12 @@ def _plan_robot(key: jax.Array, t: Truth, i: int, kind: str, taken: jax.Array, c
     pos = t.robot_rc[i]
     allowed = t.cube_free & ~taken
     home = _home_dirs(t, i, cpm) if kind == "throwing" else None
+    goal = t.cube_rc
     if kind == "pushing":
-        push_d, push_m, pushable = _push_moves(t, i)
+        push_v, push_d, push_m, pushable = _push_moves(t, i)
         allowed = allowed & pushable
-    dist = jnp.where(allowed, jnp.linalg.norm(t.cube_rc - pos, axis=-1), jnp.inf)
+        goal = push_v - 2.0 * push_d  # where the robot lines up
+    dist = jnp.where(allowed, jnp.linalg.norm(goal - pos, axis=-1), jnp.inf)
     idx = jnp.argmin(dist).astype(jnp.int32)
     found = jnp.isfinite(dist[idx])
     cube = t.cube_rc[idx]
@@ -329,7 +415,8 @@ def _plan_robot(key: jax.Array, t: Truth, i: int, kind: str, taken: jax.Array, c
         target = jnp.where(carrying, home_target, target)
         channel = jnp.where(carrying, jnp.where(far, 0, 1), channel).astype(jnp.int32)
     elif kind == "pushing":
-        target, channel = _push_target(t, i, cube, push_d[idx], push_m[idx]), jnp.int32(0)
+        v, d, m = push_v[idx], push_d[idx], push_m[idx] - 1.0
+        target, channel = _push_target(t, i, v, d, m), jnp.int32(0)
     elif kind == "throwing":
         # Drive away from home onto the cube: the throw lands it behind, towards home.
         dirs = (jnp.asarray(DIRS4) @ home[idx]) <= -0.3

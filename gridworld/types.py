@@ -101,7 +101,7 @@ class EnvStatic:
     front_k: np.ndarray  # i32[N, 8] body cells ahead of the origin (front cell = k * delta)
     carry_k: np.ndarray  # i32[N, 8] cells ahead of a carried cube
     drop_k: np.ndarray  # i32[N, 8] cells ahead of a dropped cube
-    pick_k: np.ndarray  # i32[N, 8, 2] cells hit by the pick-up ray (-1 = none)
+    pick_k: np.ndarray  # i32[N, 8, 4] cells hit by the pick-up ray (-1 = none)
     standoff2: np.ndarray  # f32[N] squared stand-off distance (cells^2)
     collide2: float  # squared robot-collision distance (cells^2)
     sim_per_primitive: float  # sim steps per primitive step (q)

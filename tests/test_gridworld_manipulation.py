@@ -7,7 +7,7 @@ Robots: 0 lifting, 1 pushing, 2 throwing, 3 lifting. Receptacle: rows 11-13, col
 import jax
 import jax.numpy as jnp
 import numpy as np
-from gridworld_helpers import GRID, place, run, world
+from gridworld_helpers import GRID, place, run, total, world
 
 import gridworld
 
@@ -131,3 +131,59 @@ def test_rescue_removes_cube():
     assert float(steps[-1][1][0]) == 1.0
     assert int(steps[-1][4]["cubes_delivered"]) == 1
     assert env.n_obs_channels == 4
+
+
+def test_cube_pushed_diagonally_into_wall_slides_along_it():
+    env, params, step = world()
+    # pusher at (3, 2) facing north-east; one diagonal move puts its front on the cube at
+    # (1, 4), whose way on is the wall (row 0): it slides east along the wall instead
+    _, state = place(env, params, {1: (3, 2, 1)}, cubes=[(1, 4)])
+    state, _ = run(env, params, step, state, {1: ((1, 4), 0)}, until=1)
+    assert tuple(state.pos[1].tolist()) == (2, 3)
+    assert _cubes(state, 1) == [(1, 5)]
+    # pushed straight into the wall, a cube stops and blocks the robot
+    _, state = place(env, params, {1: (4, 6, 2)}, cubes=[(2, 6)])
+    state, _ = run(env, params, step, state, {1: ((0, 6), 0)}, until=1)
+    assert _cubes(state, 1) == [(1, 6)]
+    assert tuple(state.pos[1].tolist()) == (3, 6)
+
+
+def test_robot_edge_drags_wall_cube_along_the_wall():
+    env, params, step = world()
+    # the cube lies against the top wall, beside the row the pusher drives along
+    _, state = place(env, params, {1: (2, 3, 0)}, cubes=[(1, 6)])
+    state, steps = run(env, params, step, state, {1: ((2, 12), 0)}, until=1)
+    assert tuple(state.pos[1].tolist()) == (2, 10)
+    assert _cubes(state, 1) == [(1, 12)]  # kept diagonally ahead of the front cell (2, 11)
+    gain = 2.0 * (_field(params, (1, 6)) - _field(params, (1, 12)))
+    np.testing.assert_allclose(total(steps, "team_reward"), gain, rtol=1e-5)
+    # a cube in open space beside the path is not touched
+    _, state = place(env, params, {1: (4, 3, 0)}, cubes=[(3, 6)])
+    state, _ = run(env, params, step, state, {1: ((4, 12), 0)}, until=1)
+    assert _cubes(state, 1) == [(3, 6)]
+
+
+def test_lift_from_a_diagonal_approach():
+    env, params, step = world()
+    # one diagonal move ends with the cube at the front cell: lifted, not pushed away
+    _, state = place(env, params, {0: (5, 3, 1)}, cubes=[(3, 5)])
+    state, _ = run(env, params, step, state, {0: ((3, 5), 1)}, until=0)
+    assert tuple(state.pos[0].tolist()) == (4, 4)
+    assert int(state.carrying[0]) == 0 and int(state.cube_status[0]) == CARRIED
+    # a cube straight beside the robot: the final turn brings it to the front, then lift
+    _, state = place(env, params, {0: (4, 5, 0)}, cubes=[(3, 5)])
+    state, _ = run(env, params, step, state, {0: ((3, 5), 1)}, until=0)
+    assert int(state.head[0]) == 2
+    assert int(state.carrying[0]) == 0 and int(state.cube_status[0]) == CARRIED
+
+
+def test_lift_from_every_heading():
+    env, params, step = world()
+    for h in range(8):
+        dr, dc = gridworld.constants.HEADING_DELTAS[h]
+        robot = (6 - 2 * dr, 6 - 2 * dc)  # two cells back along heading h from the stop cell
+        stop = (6 - dr, 6 - dc)
+        _, state = place(env, params, {0: (*robot, h)}, cubes=[(6, 6)])
+        state, _ = run(env, params, step, state, {0: ((6, 6), 1)}, until=0)
+        assert int(state.carrying[0]) == 0, (h, state.pos[0].tolist())
+        assert tuple(state.pos[0].tolist()) in (stop, robot), h

@@ -107,8 +107,8 @@ def test_scripted_beats_random_rescue():
 
 @pytest.mark.slow
 def test_scripted_beats_random_pushing_on_cubes():
-    # Pushing robots cannot push a cube that ended up in a boundary cell of the grid (their
-    # configuration space excludes the boundary ring), so scripted pushing episodes stall with
-    # a few cubes left and end by the inactivity cutoff like random ones: only cubes delivered
-    # are compared here (see the report of the baselines).
+    # A pushing robot needs two free cells behind a cube, so cubes within three cells of a
+    # wall only move along it (slides and drags, gridworld/README.md) and get stuck in the
+    # corners: scripted pushing episodes stall with a few cubes left and end by the
+    # inactivity cutoff like random ones; only cubes delivered are compared here.
     _assert_beats(*_compare("4P-SmallEmpty", 3, 0), min_fraction=0.3, time=False)

@@ -1,10 +1,14 @@
 """Dynamics-match report: the grid world against the pymunk reference (``make check-dynamics``).
 
-    python -m experiments.check_dynamics            # full matrix (every layout x robot type)
-    python -m experiments.check_dynamics --quick    # SmallEmpty only (a minute or two)
+    python -m experiments.check_dynamics            # every layout x robot type, 8 actions each,
+                                                    # SmallEmpty episodes (4L, 4R): ~5 min here
+    python -m experiments.check_dynamics --full     # 20 actions each, every layout x team episode
+    python -m experiments.check_dynamics --quick    # SmallEmpty only
 
-Writes ``benchmarks/results/dynamics_match.json`` (every record, the summaries, the tolerances)
-and ``benchmarks/results/dynamics_match.md`` (the tables), and prints the markdown.
+Writes ``benchmarks/results/dynamics_match.json`` (every record with its mismatch cause, the
+summaries, the tolerances) and ``benchmarks/results/dynamics_match.md`` (the tables), and prints
+the markdown. One grid env is compiled per (layout, team) and reused for every seed and action
+(persistent compilation cache in ``.cache/jax``, so a second run skips the compiles).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -32,34 +37,29 @@ EPISODE_TEAMS = {
     "2L+2T": ("lifting", "lifting", "throwing", "throwing"),
 }
 MIXED_LAYOUTS = ("LargeEmpty",)  # mixed teams only here (each team/layout costs a compile)
+DEFAULT_ACTIONS, FULL_ACTIONS = 8, 20
+DEFAULT_EPISODES = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}
+CLOSED_LOOP = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}
 
 
 KNOWN_MISMATCHES = [
-    "## Known mismatches (why the tolerances are not met everywhere)",
+    "## Remaining mismatches",
     "",
-    "1. Durations: the grid charges every 45° heading change separately ((45° − 15°)/3 + 3 "
-    "settle = 13 sim steps, plus a final face-the-target turn and settle), where the "
-    "reference turns once, continuously, towards the next waypoint (15° free) and drives; "
-    "its 8-connected paths are also up to 8% longer than the any-angle line. So the grid is "
-    "slower on short and turning moves (median ratio ≈ 0.9, ≈ −27 sim steps); long moves "
-    "(≥ 300 sim steps) mostly fall inside the tolerance.",
-    "2. Obstacle collisions the grid misses: the grid stops 2 cells (8.3 cm) from the target "
-    "instead of 7.35-7.95 cm, checks only the cells ahead of the origin, and does not model "
-    "the 7 mm hook box. A physics robot sent to a target within ~3 cm of a wall touches it "
-    "(as the reference does) and the action ends as an obstacle collision; the grid "
-    "reports a normal end. Never the other way round.",
-    "3. End positions beyond one cell: mostly pushing and throwing robots driving to points "
-    "near cubes or walls (physical cube contact, sliding along walls), and actions whose ends "
-    "differ because of point 2.",
-    "4. Episodes: robot-robot collisions are bodies in contact in physics, origins closer "
-    "than 0.07 m in the grid; robots 0.08-0.10 m apart front to back already touch, so "
-    "physics counts 1.5-5x more robot collisions, collided actions end early and the "
-    "open-loop replay falls out of step with the grid (cubes are no longer where the "
-    "recorded actions go). Closed loop, the scripted heuristic transfers for rescue but not "
-    "for lifting: most likely its 'ready to lift' test needs the exact grid cell and "
-    "heading, the physics robot stops 1.76 instead of 2 cells short, and the heuristic "
-    "repeats a no-op staging move (~2 sim steps in the reference, one 41.7-step primitive "
-    "step in the grid) until the inactivity cutoff.",
+    "Every macro-action outside the tolerances is given the first cause that applies "
+    "(`gridworld.physics.match.MacroRecord.cause`; table above). The pymunk side follows the "
+    "reference controller (sim-spec §2.3): straight drives of 0.0237/0.128/0.222/0.326 m take "
+    "24/129/223/327 sim steps (reference 26/130/224/328), turns add 10/25/40/55 steps for "
+    "45/90/135/180° (reference ~10/25/36/54), robot and obstacle collisions are body contacts "
+    "(including hook boxes and carried cubes) checked after 5 mm of travel or when stopped. "
+    "Every cause except 'unexplained' is a grid-world rule:",
+    "",
+    *[f"* **{k}**: {v}." for k, v in M.CAUSES.items() if k != "unexplained"],
+    "",
+    "Episodes: robot-robot collisions are body contacts in physics (the 0.06 m wide, 0.095-0.101 "
+    "m long footprints touch at origin distances up to ~0.10 m), origins closer than 0.07 m in "
+    "the grid, so physics counts more; a collided action ends early and the open-loop replay "
+    "falls out of step with the grid (cubes are no longer where the recorded actions go). "
+    "Closed loop, the scripted heuristic acts on the physics state seen through GridView.",
 ]
 
 
@@ -100,7 +100,35 @@ def summarise_macros(records: list[M.MacroRecord], tol: M.Tolerances = M.TOL) ->
         "same_effect": float(np.mean([r.grid_effect == r.physics_effect for r in records]))
         if records
         else 1.0,
+        "match": float(np.mean([r.matches(tol) for r in records])) if records else 1.0,
+        "causes": cause_counts(records, tol),
     }
+
+
+def cause_counts(records: list[M.MacroRecord], tol: M.Tolerances = M.TOL) -> dict[str, int]:
+    """Number of macro-actions per mismatch cause ('' = matched)."""
+    out = {k: 0 for k in ("", *M.CAUSES)}
+    for r in records:
+        out[r.cause(tol)] += 1
+    return out
+
+
+def cause_table(records: list[M.MacroRecord]) -> list[str]:
+    counts = cause_counts(records)
+    n = max(len(records), 1)
+    lines = ["| outcome | macro-actions | share |", "|---|---|---|"]
+    for k, v in counts.items():
+        lines.append(f"| {k or 'match (within every tolerance)'} | {v} | {v / n:.2f} |")
+    return lines
+
+
+FAILURES: list[str] = []  # cells whose grid side raised (reported, the rest still runs)
+
+
+def _failed(what: str, err: Exception) -> None:
+    msg = f"{what}: {type(err).__name__}: {str(err).splitlines()[0][:160]}"
+    FAILURES.append(msg)
+    print(f"  FAILED {msg}", flush=True)
 
 
 def run_macros(layouts, robot_types, seeds, n_actions) -> list[M.MacroRecord]:
@@ -108,25 +136,38 @@ def run_macros(layouts, robot_types, seeds, n_actions) -> list[M.MacroRecord]:
     for layout in layouts:
         for robot_type in robot_types:
             t0 = time.time()
-            jitted = M._Jitted(M.grid_env(layout, (robot_type,)))
-            for seed in seeds:
-                out += M.macro_sequence(layout, robot_type, seed, n_actions, jitted)
+            try:
+                jitted = M._Jitted(M.grid_env(layout, (robot_type,)))
+                for seed in seeds:
+                    out += M.macro_sequence(layout, robot_type, seed, n_actions, jitted)
+            except Exception as e:  # noqa: BLE001 - a broken cell must not hide the others
+                _failed(f"macro {layout} {robot_type}", e)
             print(f"  macro {layout:12s} {robot_type:8s} {time.time() - t0:5.1f} s", flush=True)
     return out
 
 
-def run_episodes(layouts, teams, seeds, max_decisions, closed_loop=()) -> list[M.EpisodeRecord]:
+def run_episodes(
+    layouts, teams, seeds, max_decisions, closed_loop=(), only=None
+) -> list[M.EpisodeRecord]:
+    """Scripted episodes (open-loop replay; also closed loop for ``closed_loop`` pairs);
+    ``only`` restricts the (layout, team name) pairs."""
     out = []
     for layout in layouts:
         for name, team in teams.items():
             if "+" in name and layout not in MIXED_LAYOUTS:
                 continue
+            if only is not None and (layout, name) not in only:
+                continue
             t0 = time.time()
-            jitted = M._Jitted(M.grid_env(layout, team))
-            for seed in seeds:
-                out.append(M.episode(layout, team, seed, max_decisions, jitted))
-                if (layout, name) in closed_loop:
-                    out.append(M.episode(layout, team, seed, max_decisions, jitted, replay=False))
+            try:
+                jitted = M._Jitted(M.grid_env(layout, team))
+                for seed in seeds:
+                    out.append(M.episode(layout, team, seed, max_decisions, jitted))
+                    if (layout, name) in closed_loop:
+                        ep = M.episode(layout, team, seed, max_decisions, jitted, replay=False)
+                        out.append(ep)
+            except Exception as e:  # noqa: BLE001
+                _failed(f"episode {layout} {name}", e)
             print(f"  episode {layout:12s} {name:6s} {time.time() - t0:5.1f} s", flush=True)
     return out
 
@@ -138,8 +179,8 @@ def _fmt(x: float, digits: int = 2) -> str:
 def macro_table(records: list[M.MacroRecord]) -> list[str]:
     lines = [
         "| layout | robot | n | same end | both done | end ≤ 1 cell | median / max end (cells) "
-        "| median duration ratio | duration within tol | all within tol | same effect |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| median duration ratio | duration within tol | all within tol | same effect | match |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple[str, str], list] = {}
     for r in records:
@@ -163,6 +204,7 @@ def _macro_row(layout: str, robot_type: str, s: dict) -> str:
         _fmt(s["duration_within"]),
         _fmt(s["within_tolerance"]),
         _fmt(s["same_effect"]),
+        _fmt(s["match"]),
     ]
     return "| " + " | ".join(cells) + " |"
 
@@ -202,7 +244,10 @@ def markdown(macros, episodes, command: str, seconds: float) -> str:
         "Tolerances (what a 24 cells/m grid can promise): end positions within "
         f"{tol.end_cells:g} cell (4.17 cm); durations within {tol.duration_rel:.0%} plus "
         f"{tol.duration_abs:g} sim steps (stand-off rounding to whole cells and 45° headings); "
-        "the same end effector outcome; per episode the same cubes delivered.",
+        "the same end (normal / obstacle / robot collision / cap) and the same end effector "
+        "outcome; per episode the same cubes delivered. A macro-action *matches* when all of "
+        "these hold ('match' column); 'all within tol' is the position and duration test over "
+        "the actions that ended normally in both.",
         "",
         "## Per macro-action (single robot, fixed seeded sequences; physics started from the "
         "grid's state before every action)",
@@ -211,44 +256,60 @@ def markdown(macros, episodes, command: str, seconds: float) -> str:
         "actions where both ended normally ('done') and the grid took ≥ 50 sim steps.",
         "",
     ]
-    body = macro_table(macros) + ["", "## Per episode (four-robot teams, scripted heuristic)", ""]
+    body = macro_table(macros) + ["", "### Outcomes by cause", "", *cause_table(macros)]
+    body += ["", "## Per episode (four-robot teams, scripted heuristic)", ""]
     body += [
         "replay: the physics robots execute the grid episode's macro-actions (each robot its own "
         "sequence, in order) until one runs out; closed_loop: the heuristic acts on the physics "
         "state through GridView.",
         "",
     ]
-    return "\n".join(head + body + episode_table(episodes) + ["", *KNOWN_MISMATCHES]) + "\n"
+    failed = (
+        ["", "## Cells that failed to run", "", *[f"* {f}" for f in FAILURES]] if FAILURES else []
+    )
+    tail = episode_table(episodes) + failed + ["", *KNOWN_MISMATCHES]
+    return "\n".join(head + body + tail) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="SmallEmpty only")
-    parser.add_argument("--actions", type=int, default=20, help="macro-actions per sequence")
+    scope = parser.add_mutually_exclusive_group()
+    scope.add_argument("--quick", action="store_true", help="SmallEmpty only")
+    scope.add_argument(
+        "--full",
+        action="store_true",
+        help=f"{FULL_ACTIONS} actions per sequence and every layout x team episode",
+    )
+    parser.add_argument("--actions", type=int, default=None, help="macro-actions per sequence")
     parser.add_argument("--seeds", type=int, default=1, help="seeds per sequence / episode")
-    parser.add_argument("--max-decisions", type=int, default=1200)
+    parser.add_argument("--max-decisions", type=int, default=None)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     _cache()
     t0 = time.time()
     layouts = ("SmallEmpty",) if args.quick else LAYOUTS
+    n_actions = args.actions or (FULL_ACTIONS if args.full else DEFAULT_ACTIONS)
+    max_decisions = args.max_decisions or (1200 if args.full else 400)
     seeds = list(range(args.seeds))
     print("macro-actions ...", flush=True)
-    macros = run_macros(layouts, ROBOT_TYPES, seeds, args.actions)
+    macros = run_macros(layouts, ROBOT_TYPES, seeds, n_actions)
     print("episodes ...", flush=True)
-    closed = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}
-    episodes = run_episodes(layouts, EPISODE_TEAMS, seeds, args.max_decisions, closed)
+    only = None if args.full else DEFAULT_EPISODES
+    episodes = run_episodes(layouts, EPISODE_TEAMS, seeds, max_decisions, CLOSED_LOOP, only)
     seconds = time.time() - t0
-    command = "python -m experiments.check_dynamics" + (" --quick" if args.quick else "")
+    given = sys.argv[1:] if argv is None else list(argv)
+    command = " ".join(["python -m experiments.check_dynamics", *given])
     md = markdown(macros, episodes, command, seconds)
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {
         "command": command,
         "seconds": seconds,
         "tolerances": M.as_dict(M.TOL),
+        "causes": M.CAUSES,
         "macro_summary": summarise_macros(macros),
-        "macro_actions": [M.as_dict(r) for r in macros],
+        "macro_actions": [M.as_dict(r) | {"cause": r.cause()} for r in macros],
         "episodes": [M.as_dict(r) for r in episodes],
+        "failures": FAILURES,
     }
     (args.out / "dynamics_match.json").write_text(json.dumps(payload, indent=1))
     (args.out / "dynamics_match.md").write_text(md)

@@ -1,6 +1,6 @@
 """Re-evaluate the latest good checkpoint of a run and draw its policies' trajectories.
 
-    python -m experiments.evaluate RUN_DIR [--episodes 20] [--render N] [--sim grid]
+    python -m experiments.evaluate RUN_DIR [--episodes 20] [--render N] [--sim grid|pymunk]
 
 Writes ``RUN_DIR/eval/<checkpoint>/``: ``table.md`` and ``results.json`` (mean ± std over the
 episodes of time cost, robot collisions, cubes delivered, return, win rate, per seed and pooled)
@@ -9,7 +9,12 @@ seed): each robot's path over the layout, robot collisions as red crosses
 (:func:`gridworld.render.render_episode`). Damaged checkpoints are reported and skipped.
 
 ``--sim`` chooses the simulator the policy is evaluated in: ``grid`` (the training grid
-world). ``pymunk`` (the physics simulator) is reserved: add its builder to ``SIMULATORS``.
+world) or ``pymunk`` (the physics reference, :mod:`gridworld.physics`): the same episodes count
+in the grid world, then every member's greedy policy runs ``--episodes`` episodes in the
+pymunk environment, acting on the grid world's observation of the physics state
+(:mod:`gridworld.physics.policy_eval`); ``table.md`` and ``results.json`` give both, side by
+side (``results.json["pymunk"]`` holds the physics summary). ``--max-decisions`` caps a physics
+episode (capped episodes are counted in ``capped``; their numbers are lower bounds).
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ from experiments import settings as st
 
 EVAL_SALT = 1 << 29
 # simulator name -> None while not available, else make_env(resolved) -> (env, env_params)
-SIMULATORS: dict[str, Any] = {"grid": "training", "pymunk": None}
+SIMULATORS: dict[str, Any] = {"grid": "training", "pymunk": "physics reference"}
+PYMUNK_SALT = 1 << 28
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,6 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", default="0", metavar="S", help="evaluation seed (default: 0)")
     p.add_argument(
+        "--max-decisions",
+        default="2000",
+        metavar="D",
+        help="robot decisions per pymunk episode at most (default: 2000)",
+    )
+    p.add_argument(
         "--overwrite",
         action="store_true",
         help="replace an existing evaluation of the same checkpoint (default: refuse)",
@@ -91,6 +103,7 @@ def _check(args: argparse.Namespace) -> dict[str, int]:
         "render": _int("--render", args.render, 0),
         "render_steps": _int("--render-steps", args.render_steps, 1),
         "seed": _int("--seed", args.seed, 0),
+        "max_decisions": _int("--max-decisions", args.max_decisions, 1),
     }
 
 
@@ -111,6 +124,7 @@ def main(argv: Sequence[str] | None = None, backend: Any = None) -> int:
         from experiments.program import Program
 
         program = Program(resolved, backend)
+        view = _pymunk_view(program) if args.sim == "pymunk" else None
     except (ValueError, rdir.RunDirError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -137,7 +151,22 @@ def main(argv: Sequence[str] | None = None, backend: Any = None) -> int:
         f"{resolved['scenario']} {resolved['algo']}: {found.path.name}, "
         f"{opts['episodes']} episodes per seed (--sim {args.sim})"
     )
-    table = lu.eval_markdown(summary, labels, title)
+    table = lu.eval_markdown(summary, labels, title.replace(f"--sim {args.sim}", "grid world"))
+    if view is not None:
+        physics = evaluate_pymunk(program, view, found.runner, opts, backend, report)
+        summary["pymunk"] = lu.eval_summary(physics, program.seeds, resolved["settings"])
+        summary["pymunk"]["episode_ends"] = {
+            k: int(physics[k].sum()) for k in ("terminated", "truncated", "capped")
+        }
+        table += "\n" + lu.eval_markdown(
+            summary["pymunk"], labels, title.replace(f"--sim {args.sim}", "pymunk physics")
+        )
+        ends = summary["pymunk"]["episode_ends"]
+        table += (
+            f"\npymunk episode ends: {ends['terminated']} terminated, {ends['truncated']} "
+            f"truncated (inactivity), {ends['capped']} capped at {opts['max_decisions']} "
+            "decisions.\n"
+        )
     (out / "table.md").write_text(table)
     rdir.write_json(out / "results.json", summary)
     print(table)
@@ -147,6 +176,35 @@ def main(argv: Sequence[str] | None = None, backend: Any = None) -> int:
     for p in written:
         print(f"wrote {p}")
     return 0
+
+
+def _pymunk_view(program) -> Any:
+    """The GridView of a physics env matching the run's grid env (ValueError if none)."""
+    from gridworld.physics import policy_eval as pe
+
+    if program.env is None or not hasattr(program.env, "static"):
+        raise ValueError("--sim pymunk needs a grid-world run (this backend has no grid env)")
+    return pe.make_view(program.env)
+
+
+def evaluate_pymunk(program, view, runner, opts: dict[str, int], backend, report) -> dict:
+    """{field: f64[K, S, E]} of every member's greedy policy in the pymunk environment."""
+    import numpy as np
+
+    from gridworld.physics import policy_eval as pe
+
+    rows = []
+    for k in range(program.n_settings):
+        row = []
+        for s in range(program.n_seeds):
+            report(f"pymunk: setting {k} seed {program.seeds[s]}, {opts['episodes']} episodes ...")
+            policy = backend.greedy_policy(program, program.member(runner, k, s))
+            seed = PYMUNK_SALT + opts["seed"] + 1000 * s
+            row.append(
+                pe.evaluate_policy(view, policy, opts["episodes"], seed, opts["max_decisions"])
+            )
+        rows.append(row)
+    return {f: np.array([[m[f] for m in row] for row in rows]) for f in pe.FIELDS}
 
 
 def render(program, runner, resolved, out: Path, opts: dict[str, int], backend) -> list[Path]:

@@ -81,30 +81,58 @@ def test_a_straight_drive_matches_the_grid_time(lifting_small):
     assert r.end_distance_m <= M.TOL.end_cells / M.CELLS_PER_METRE
 
 
-KNOWN_MACRO_GAP = (
-    "known grid-world mismatches (benchmarks/results/dynamics_match.md): per-45°-turn settle "
-    "costs make grid durations ~10% / ~27 sim steps longer on turning moves, and targets near "
-    "walls end in an obstacle collision in physics but not in the grid (2-cell stand-off, no "
-    "hook box); the check keeps the stated tolerance"
-)
-KNOWN_EPISODE_GAP = (
-    "known mismatch: physics counts body contacts as robot collisions (the grid: origins "
-    "< 0.07 m), so collided actions end early and the open-loop replay falls out of step"
-)
+def test_a_target_inside_the_standoff_is_a_documented_backup(lifting_small):
+    # the target one cell ahead: the reference backs up ~3 cm, the grid only stays (README §4)
+    _, state = _placed(lifting_small, (6, 8), 0, [(0, 0)])
+    r = M.fixed_sequence(lifting_small, state, [((6, 9), 0)])[0]
+    assert r.grid_end == pytest.approx(r.physics_end, abs=0.05)
+    assert r.physics_end[0] < r.grid_end[0] - 0.02  # physics backed up
+    assert r.target_distance_m < M.standoff("lifting") and r.cause() == "backup"
+
+
+def test_a_grid_pose_in_a_wall_is_flagged(lifting_small):
+    # origin on the second cell from the bottom-left corner, facing into it (225°): the grid's
+    # one-cell C-space admits it, the 0.0515 m front and 0.03 m sides reach the walls
+    _, state = _placed(lifting_small, (10, 1), 5, [(0, 0)])
+    penv = PhysicsEnv("SmallEmpty", ("lifting",))
+    assert M.sync_physics(penv, lifting_small.genv, state) == [True]
+    _, state = _placed(lifting_small, (6, 8), 5, [(0, 0)])
+    assert M.sync_physics(penv, lifting_small.genv, state) == [False]
+
+
+def test_a_short_sequence_matches_or_has_a_documented_cause(lifting_small):
+    """Default-run match test: every macro-action of a fixed SmallEmpty sequence is either
+    within every tolerance or falls under one of the documented grid-world causes."""
+    records = M.macro_sequence("SmallEmpty", "lifting", seed=0, n_actions=8, jitted=lifting_small)
+    assert len(records) == 8
+    causes = [r.cause() for r in records]
+    assert "unexplained" not in causes, [r for r in records if r.cause() == "unexplained"]
+    for r in records:
+        if not r.cause():
+            assert r.same_end and r.same_effect and r.within()
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason=KNOWN_MACRO_GAP, strict=False)
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("robot_type", ROBOT_TYPES)
 def test_macro_matrix(layout, robot_type):
+    """Full matrix: every mismatch has a documented cause, and the actions without one hold
+    the tolerances (benchmarks/results/dynamics_match.md gives the counts per cause)."""
     records = M.macro_sequence(layout, robot_type, seed=0, n_actions=20)
-    done = [r for r in records if r.same_end and r.grid_end_kind == "done"]
-    assert done, "no macro-action ended normally in both simulators"
-    near = np.mean([r.end_distance_m <= M.TOL.end_cells / M.CELLS_PER_METRE for r in done])
-    assert near >= 0.9
-    assert np.mean([r.within() for r in done]) >= 0.8
-    assert np.mean([r.same_end for r in records]) >= M.TOL.min_agree
+    assert records
+    unexplained = [r for r in records if r.cause() == "unexplained"]
+    assert not unexplained, unexplained
+    for r in records:
+        if not r.cause():
+            assert r.same_end and r.same_effect
+            assert r.grid_end_kind != "done" or r.within()
+
+
+KNOWN_EPISODE_GAP = (
+    "known mismatch (benchmarks/results/dynamics_match.md): physics counts body contacts as "
+    "robot collisions (the grid: origins < 0.07 m), so collided actions end early and the "
+    "open-loop replay of the grid's actions falls out of step"
+)
 
 
 @pytest.mark.slow
@@ -115,3 +143,19 @@ def test_episode_replay_delivers_the_same_cubes(layout):
     record = M.episode(layout, team, seed=0, max_decisions=1200)
     assert record.physics_cubes == record.grid_cubes
     assert abs(record.physics_time_s - record.grid_time_s) <= M.TOL.time_rel * record.grid_time_s
+
+
+KNOWN_CLOSED_LOOP_GAP = (
+    "known mismatch (benchmarks/results/dynamics_match.md): closed loop, the scripted heuristic "
+    "sees the physics state snapped to cells and 45° headings and repeats actions that are "
+    "no-ops in physics (1.76-cell stand-off, cubes off their cell centres) until the "
+    "inactivity cutoff"
+)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason=KNOWN_CLOSED_LOOP_GAP, strict=False)
+def test_closed_loop_rescue_delivers_the_same_cubes():
+    record = M.episode("SmallEmpty", ("rescue",) * 4, seed=0, max_decisions=400, replay=False)
+    assert record.grid_end == record.physics_end == "terminated"
+    assert record.physics_cubes == record.grid_cubes

@@ -206,6 +206,13 @@ class PhysicsEnv:
         robot = self.world.robots[index]
         return [self.world.overlaps(s, (OBSTACLE, ROBOT, CUBE)) for s in robot.shapes]
 
+    def robot_overlaps(self, index: int, types: tuple[int, ...] = (OBSTACLE,)) -> bool:
+        """Whether robot ``index``'s body (hook box, carried cube) penetrates a shape of the
+        given collision types (default: walls, dividers, fillets)."""
+        robot = self.world.robots[index]
+        shapes = robot.shapes + ([robot.carried_shape] if robot.carried_shape else [])
+        return any(self.world.overlaps(s, types) for s in shapes)
+
     def _remove_last_robot(self) -> None:
         robot = self.world.robots.pop()
         for shape in robot.shapes:

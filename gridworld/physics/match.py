@@ -30,8 +30,10 @@ from gridworld import policies as P
 from gridworld import tables as T
 from gridworld.env import GridWorld, cell_to_action
 from gridworld.generator import place_state
+from gridworld.physics.effectors import ARRIVAL_TOLERANCE
 from gridworld.physics.env import PhysicsEnv
 from gridworld.physics.render_obs import GridView, cell_centre
+from gridworld.physics.world import OBSTACLE, end_effector_x
 
 CELLS_PER_METRE = 24
 SCRIPTED_FRACTION = 0.7  # the rest of a fixed sequence is uniform random legal actions
@@ -49,6 +51,38 @@ class Tolerances:
 
 
 TOL = Tolerances()
+
+# Why a macro-action can fall outside the tolerances (MacroRecord.cause); every one but
+# "unexplained" is a documented grid-world simplification (gridworld/README.md, the report).
+CAUSES = {
+    "start_overlap": "the grid's start pose puts the robot body into a wall or divider (C-space "
+    "dilated by floor(RADIUS x 24) = 1 cell < RADIUS): physics registers the contact at once",
+    "backup": "target closer than the stand-off: the reference backs up, the grid only turns",
+    "wall_contact": "physics touches a wall or divider on the way or at the stand-off point "
+    "(straight line to a target near a wall, 0.06 m wide body, hook box); the grid checks only "
+    "the one-cell body line ahead of the origin",
+    "blocked": "physics stopped short of its planned end (a pushed cube pinned or sliding on "
+    "a wall, a cube in the way): the grid pushes exact cells",
+    "grid_stop": "end > 1 cell apart with physics at its planned stand-off point: the grid stops "
+    "at the first path cell within round(stand-off) = 2 cells of the target, on an "
+    "8-connected path, not on the straight line",
+    "grid_obstacle": "the grid reports an obstacle collision that physics does not have: its "
+    "one-cell body line enters a rasterised obstacle cell (walls, fillets and dividers drawn as "
+    "whole cells)",
+    "grid_pickup": "same end within the tolerances, but only physics lifts/throws/rescues: "
+    "the reference's 4.4 cm ray from the stand-off point hits the cube at the target, the "
+    "grid's pick-up cells lie along one of 8 headings from its stop cell and miss it (a "
+    "diagonal approach pushes the cube instead)",
+    "grid_turns": "duration outside the tolerance, grid slower: the grid charges every 45° "
+    "heading change on its path (+3 settle each) and a final face-the-target turn; the "
+    "reference turns once and corrects the last 15° while driving",
+    "unexplained": "none of the above",
+}
+
+
+def standoff(robot_type: str) -> float:
+    """Metres between the origin and the target at the end of a move (EE + half a cube)."""
+    return end_effector_x(robot_type) + C.CUBE_SIZE / 2
 
 
 @dataclass
@@ -71,10 +105,48 @@ class MacroRecord:
     physics_end_kind: str
     grid_effect: str  # none, lift, drop, deliver, throw, rescue
     physics_effect: str
+    target_distance_m: float = 0.0  # start origin -> target point
+    start_overlap: bool = False  # the synced start pose overlaps an obstacle in physics
+    physics_plan_gap_m: float = 0.0  # physics end -> its planned final waypoint
 
     @property
     def same_end(self) -> bool:
         return self.grid_end_kind == self.physics_end_kind
+
+    @property
+    def same_effect(self) -> bool:
+        return self.grid_effect == self.physics_effect
+
+    def matches(self, tol: Tolerances = TOL) -> bool:
+        """Same end and end-effector outcome, and (normal ends) position and duration in tol."""
+        if not (self.same_end and self.same_effect):
+            return False
+        return self.grid_end_kind != "done" or self.within(tol)
+
+    def cause(self, tol: Tolerances = TOL) -> str:
+        """'' when the action matches, else the first documented reason that applies
+        (``CAUSES``); 'unexplained' when none does."""
+        if self.matches(tol):
+            return ""
+        if self.start_overlap:
+            return "start_overlap"
+        if self.target_distance_m < standoff(self.robot_type):
+            return "backup"
+        if self.grid_end_kind == "done" and self.physics_end_kind == "obstacle":
+            return "wall_contact"
+        if self.grid_end_kind == "obstacle" and self.physics_end_kind == "done":
+            return "grid_obstacle"
+        if self.same_end and self.grid_end_kind == "done":
+            if self.physics_plan_gap_m >= ARRIVAL_TOLERANCE:
+                return "blocked"
+            if self.end_distance_m > tol.end_cells / CELLS_PER_METRE + 1e-9:
+                return "grid_stop"
+            fired = ("lift", "throw", "rescue")
+            if self.grid_effect == "none" and self.physics_effect in fired:
+                return "grid_pickup"
+            if not self.within(tol) and self.grid_sim_steps > self.physics_sim_steps:
+                return "grid_turns"
+        return "unexplained"
 
     def within(self, tol: Tolerances = TOL) -> bool:
         """End position and duration inside the tolerances (for actions that ended the same)."""
@@ -114,8 +186,11 @@ def grid_env(layout: str, team: tuple[str, ...], res: int = CELLS_PER_METRE) -> 
     return GridWorld(variants, tuple(team), res, n_cubes, rescue, name=layout)
 
 
-def sync_physics(penv: PhysicsEnv, genv: GridWorld, state) -> None:
-    """Set the physics env to a grid State (cell centres, 45° headings, carried cubes)."""
+def sync_physics(penv: PhysicsEnv, genv: GridWorld, state) -> list[bool]:
+    """Set the physics env to a grid State (cell centres, 45° headings, carried cubes).
+
+    Returns, per robot, whether its body overlapped a wall or divider as placed (before the
+    settling steps push it out): a grid pose the reference could not be in."""
     st = genv.static
     offsets = layouts.offset_choices(penv.layout)[int(state.variant)]
     pos, head = np.asarray(state.pos), np.asarray(state.head)
@@ -129,8 +204,16 @@ def sync_physics(penv: PhysicsEnv, genv: GridWorld, state) -> None:
     )
     states = ["delivered" if s == C.CUBE_DONE else "free" for s in status]
     penv.reset_to(
-        offsets, np.array(poses), cubes, cube_states=states, carrying=np.asarray(state.carrying)
+        offsets,
+        np.array(poses),
+        cubes,
+        settle=False,
+        cube_states=states,
+        carrying=np.asarray(state.carrying),
     )
+    overlap = [penv.robot_overlaps(i, (OBSTACLE,)) for i in range(st.n_robots)]
+    penv.settle()
+    return overlap
 
 
 def decode(genv: GridWorld, pos: np.ndarray, head: int, action: int) -> tuple[np.ndarray, int]:
@@ -276,7 +359,8 @@ def _replay(jitted: _Jitted, penv: PhysicsEnv, before, after, info, action: int)
     genv = jitted.genv
     st = genv.static
     pos, head = np.asarray(before.pos[0]), int(before.head[0])
-    sync_physics(penv, genv, before)
+    overlap = sync_physics(penv, genv, before)[0]
+    start = penv.observe().robot_pose[0, :2]
     target, channel = decode(genv, pos, head, action)
     channel = min(channel, C.N_ACTION_CHANNELS[penv.team[0]] - 1)
     draw = tuple(float(v) for v in np.asarray(after.throw_draw[0]))
@@ -300,6 +384,9 @@ def _replay(jitted: _Jitted, penv: PhysicsEnv, before, after, info, action: int)
         _physics_kind(penv, 0),
         _grid_effect(genv, before, after),
         _physics_effect(penv, carry0, deliv0),
+        float(np.linalg.norm(target - start)),
+        bool(overlap),
+        float(np.linalg.norm(p_end - penv.controllers[0].plan.positions[-1])),
     )
 
 

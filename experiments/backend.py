@@ -88,3 +88,35 @@ def greedy_policy(program: Any, member: Any):
         )
 
     return policy
+
+
+BASELINES = ("random", "scripted")
+# evaluation metric name -> gridworld.evaluate.EvalResult field
+_BASELINE_METRICS = {
+    "time_cost": "time_cost_s",
+    "robot_collisions": "robot_collisions",
+    "cubes_delivered": "cubes_delivered",
+}
+
+
+def baselines(program: Any, key: Any, n_episodes: int) -> dict[str, dict[str, float]]:
+    """The random and scripted policies on the run's environment, for the final table.
+
+    Returns {policy: {"<metric>_mean": ..., "<metric>_std": ..., "episodes": n}} with the
+    evaluation's metric names (time_cost, robot_collisions, cubes_delivered).
+    """
+    import jax
+
+    from gridworld import evaluate, policies
+
+    fns = {"random": policies.random_policy, "scripted": policies.scripted_policy}
+    out: dict[str, dict[str, float]] = {}
+    for i, name in enumerate(BASELINES):
+        res = evaluate.evaluate(
+            program.env, fns[name], jax.random.fold_in(key, i), n_episodes, program.env_params
+        )
+        row: dict[str, float] = {"episodes": n_episodes}
+        for ours, theirs in _BASELINE_METRICS.items():
+            row[f"{ours}_mean"], row[f"{ours}_std"] = res.mean_std(theirs)
+        out[name] = row
+    return out

@@ -159,3 +159,14 @@ def make_env(scenario: str, overrides: dict[str, Any]) -> tuple[Any, Any]:
 def greedy_policy(program: Any, member_state: Any):
     """A policy for rendering: the fake has no env, so this is only a placeholder."""
     raise NotImplementedError("the fake trainer cannot render episodes")
+
+
+def baselines(program: Any, key: jax.Array, n_episodes: int) -> dict[str, dict[str, float]]:
+    """Fixed stand-in baseline figures (the real ones run gridworld policies)."""
+    rows = {"random": (100.0, 40.0, 1.0), "scripted": (30.0, 10.0, 6.0)}
+    out = {}
+    for name, (tc, coll, cubes) in rows.items():
+        out[name] = {"episodes": n_episodes, "time_cost_mean": tc, "time_cost_std": 1.0,
+                     "robot_collisions_mean": coll, "robot_collisions_std": 2.0,
+                     "cubes_delivered_mean": cubes, "cubes_delivered_std": 0.5}  # fmt: skip
+    return out

@@ -346,6 +346,33 @@ def eval_markdown(summary: Mapping[str, Any], labels: Sequence[str], title: str)
     return "\n".join(lines) + "\n"
 
 
+def baselines_markdown(
+    summary: Mapping[str, Any], baselines: Mapping[str, Mapping[str, float]], labels: Sequence[str]
+) -> str:
+    """The baselines' rows and, per setting, the learned policy against each baseline.
+
+    ``summary`` is :func:`eval_summary`'s (its pooled rows are compared); ``baselines`` maps a
+    policy name to ``{"<metric>_mean", "<metric>_std", "episodes"}`` for some of the metrics.
+    """
+    names = [n for n in summary["metrics"] if f"{n}_mean" in next(iter(baselines.values()))]
+    head = "| policy | episodes | " + " | ".join(EVAL_LABELS[n] for n in names) + " |"
+    lines = ["#### baselines on the same scenario", "", head, "|" + "---|" * (2 + len(names))]
+    for name, row in baselines.items():
+        cells = [f"{row[f'{n}_mean']:.1f} ± {row[f'{n}_std']:.1f}" for n in names]
+        lines.append(f"| {name} | {row['episodes']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for p in summary["pooled"]:
+        for name, row in baselines.items():
+            parts = []
+            for n in names:
+                mine, theirs = p[f"{n}_mean"], row[f"{n}_mean"]
+                ratio = f", ×{mine / theirs:.2f}" if theirs > 0 else ""
+                diff = f"{mine - theirs:+.1f}{ratio}"
+                parts.append(f"{EVAL_LABELS[n]} {mine:.1f} vs {theirs:.1f} ({diff})")
+            lines.append(f"- {labels[p['k']]} (pooled) vs {name}: " + "; ".join(parts))
+    return "\n".join(lines) + "\n"
+
+
 def eval_brief(summary: Mapping[str, Any]) -> str:
     """Short text for the progress bar: pooled time cost / cubes of setting 0."""
     p = summary["pooled"][0]

@@ -235,8 +235,12 @@ class TrainLoop:
             f"{int(totals['decisions'].min())}+ decisions per seed"
         )
         summary["decisions"] = totals["decisions"].tolist()
-        rdir.write_json(self.rd.final_json, summary)
         table = lu.eval_markdown(summary, self.labels, title)
+        baselines = self._baselines()
+        if baselines:
+            summary["baselines"] = baselines
+            table += "\n" + lu.baselines_markdown(summary, baselines, self.labels)
+        rdir.write_json(self.rd.final_json, summary)
         self.rd.final_md.write_text(table)
         self.log.flush()
         logs = [[lu.read_jsonl(self.rd.member_log(n)) for n in row] for row in self.names]
@@ -253,6 +257,17 @@ class TrainLoop:
             f"checkpoints/ (latest {self.last_ckpt.name if self.last_ckpt else 'none'})"
         )
         return 0
+
+    def _baselines(self) -> dict[str, Any] | None:
+        """The backend's baseline policies (random, scripted) over the final-eval episodes."""
+        from experiments.program import BASELINE_EVAL
+
+        fn = getattr(self.program.backend, "baselines", None)
+        n = int(self.cfg.get("baseline_episodes", 0))
+        if fn is None or n == 0:
+            return None
+        self.say(f"baseline policies, {n} episodes each ...")
+        return fn(self.program, self.program.eval_keys(BASELINE_EVAL)[0, 0], n)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -30,6 +30,7 @@ from experiments.logging_utils import metrics_as_dict
 
 EVAL_SALT = 0x5EED
 FINAL_EVAL = 1 << 30
+BASELINE_EVAL = FINAL_EVAL + 1  # eval-key index of the baseline policies' episodes
 
 
 class Program:
@@ -49,29 +50,62 @@ class Program:
         self.seeds = list(resolved["seed_values"])
         self.n_settings, self.n_seeds = len(configs), len(self.seeds)
         self.keys = jnp.stack([jax.random.key(s) for s in self.seeds])
-        init = jax.vmap(jax.vmap(self.trainer.init, in_axes=(0, None)), in_axes=(None, 0))
-        self._init = jax.jit(init)
+        self._init = jax.jit(self._over_members(self._init_members))
         self._chunks: dict[int, Any] = {}
         self._evals: dict[int, Any] = {}
 
+    # ---------------------------------------------------------------- batching
+    def _over_members(self, fn):
+        """Run the single-member ``fn`` over [K, S] leading axes with ONE vmap of K·S members.
+
+        Equal to ``vmap(vmap(fn))``, but tracing a second vmap level around the trainer's
+        scan and while loops took 5x longer (29-40 s against 6 s for the chunk program of
+        4L-SmallEmpty: every batching level re-traces the nested loop bodies).
+        """
+        k, s = self.n_settings, self.n_seeds
+
+        def flat(x):
+            return x.reshape((k * s, *x.shape[2:]))
+
+        def unflat(x):
+            return x.reshape((k, s, *x.shape[1:]))
+
+        def wrapped(*args):
+            out = jax.vmap(fn)(*jax.tree.map(flat, args))
+            return jax.tree.map(unflat, out)
+
+        return wrapped
+
+    def _init_members(self, key: jax.Array, hparams: Any) -> Any:
+        return self.trainer.init(key, hparams)
+
     # ---------------------------------------------------------------- state
+    def _init_args(self) -> tuple[jax.Array, Any]:
+        """Keys and hyperparameters broadcast to [K, S] (member (k, s): seed s, setting k)."""
+        k, s = self.n_settings, self.n_seeds
+        keys = jnp.broadcast_to(self.keys[None], (k, s))
+        hps = jax.tree.map(
+            lambda x: jnp.broadcast_to(x[:, None], (k, s, *x.shape[1:])), self.hparams
+        )
+        return keys, hps
+
     def init(self) -> Any:
-        return self._init(self.keys, self.hparams)
+        return self._init(*self._init_args())
 
     def template(self) -> Any:
         """Abstract runner (shapes/dtypes/treedef) for restoring checkpoints."""
-        return jax.eval_shape(self._init, self.keys, self.hparams)
+        return jax.eval_shape(self._init, *self._init_args())
 
     # ---------------------------------------------------------------- compiled calls
     def _chunk_fn(self, n: int):
         if n not in self._chunks:
-            fn = jax.vmap(jax.vmap(lambda r: self.trainer.run_chunk(r, n)))
+            fn = self._over_members(lambda r: self.trainer.run_chunk(r, n))
             self._chunks[n] = jax.jit(fn, donate_argnums=0)
         return self._chunks[n]
 
     def _eval_fn(self, n: int):
         if n not in self._evals:
-            fn = jax.vmap(jax.vmap(lambda r, k: self.trainer.evaluate(r, k, n)))
+            fn = self._over_members(lambda r, k: self.trainer.evaluate(r, k, n))
             self._evals[n] = jax.jit(fn)
         return self._evals[n]
 

@@ -42,6 +42,11 @@ OPTIONS: dict[str, tuple[Any, str]] = {
     "eval_episodes": (20, "episodes per evaluation (per seed and setting)"),
     "checkpoint_every": (5, "save a checkpoint every N chunks (and at the end)"),
     "keep_checkpoints": (2, "complete checkpoints kept on disk (>= 2 keeps a fallback)"),
+    "baseline_episodes": (
+        20,
+        "episodes of the random and scripted policies evaluated beside the final evaluation "
+        "(0: none)",
+    ),
 }
 INT_OPTIONS = {
     # name: minimum
@@ -53,6 +58,7 @@ INT_OPTIONS = {
     "eval_episodes": 1,
     "checkpoint_every": 1,
     "keep_checkpoints": 1,
+    "baseline_episodes": 0,
 }
 
 

@@ -134,6 +134,11 @@ def test_run_writes_the_run_directory(fake_run):
     assert [p["seed"] for p in final["pooled"]] == ["pooled"] and len(final["members"]) == 2
     md = (root / "final_eval.md").read_text()
     assert "time cost (s)" in md and "robot collisions" in md and "cubes delivered" in md
+    assert sorted(final["baselines"]) == ["random", "scripted"]
+    assert "| random | 20 | 100.0 ± 1.0 | 40.0 ± 2.0 | 1.0 ± 0.5 |" in md
+    learned = final["pooled"][0]["cubes_delivered_mean"]  # the fake always delivers 3
+    assert f"cubes delivered {learned:.1f} vs 1.0 (+2.0, ×3.00)" in md
+    assert f"cubes delivered {learned:.1f} vs 6.0 (-3.0, ×0.50)" in md
     assert list((root / "tb" / "seed0").glob("events.out.tfevents.*"))
     assert (root / "curves" / "return.png").stat().st_size > 1000
     steps = sorted(p.name for p in (root / "checkpoints").iterdir())
@@ -177,8 +182,7 @@ def test_evaluate_cli(fake_run, tmp_path, capsys):
     shutil.copytree(fake_run[0], root)
     before = tree_digest(root)
     assert evaluate.main([str(root), "--sim", "pymunk"], backend=fake_trainer) == 2
-    err = capsys.readouterr().err
-    assert "--sim pymunk is not available yet" in err and "grid" in err
+    assert "--sim pymunk needs a grid-world run" in capsys.readouterr().err
     assert evaluate.main([str(root), "--sim", "bullet"], backend=fake_trainer) == 2
     assert "'bullet'" in capsys.readouterr().err
     assert evaluate.main([str(root), "--episodes", "0"], backend=fake_trainer) == 2

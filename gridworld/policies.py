@@ -309,7 +309,10 @@ def _dir8(u: jax.Array) -> jax.Array:
     """f32[..., 2]: the 8-connected unit move (drow, dcol) closest in angle to ``u``."""
     d = jnp.asarray(C.HEADING_DELTAS, jnp.float32)
     score = (u[..., None, :] * _unit(d)).sum(-1)
-    return d[jnp.argmax(score, axis=-1)]
+    # A one-hot select, not ``d[argmax]``: XLA:CPU (jax 0.11.2) fails to compile the gather of
+    # this constant fused into the egocentric-action arithmetic for a lone pusher.
+    pick = jnp.argmax(score, axis=-1)[..., None] == jnp.arange(d.shape[0])
+    return jnp.where(pick[..., None], d, 0.0).sum(-2)
 
 
 def _stop_at(x: jax.Array, arrive: jax.Array) -> jax.Array:

@@ -40,6 +40,17 @@ def test_actions_are_legal_under_jit_vmap(scenario, policy):
     assert legal.all()
 
 
+def test_scripted_policy_jits_for_a_lone_pusher():
+    """Regression: XLA:CPU failed to compile (LLVM IR translation) the gather in ``_dir8``
+    fused into the egocentric-action arithmetic when the team was one pushing robot."""
+    env = gridworld.make_custom("SmallEmpty", ("pushing",))
+    obs, state = jax.jit(env.reset)(jax.random.key(0), env.default_params)
+    act = jax.jit(lambda k, o, s: policies.scripted_policy(k, o, s, env))(
+        jax.random.key(1), obs, state
+    )
+    assert act.shape == (1,) and bool(obs.action_mask[0, act[0]])
+
+
 def test_random_policy_covers_the_mask():
     env = gridworld.make("4P-SmallEmpty")
     obs, state = jax.jit(env.reset)(jax.random.key(0), env.default_params)

@@ -96,6 +96,7 @@ _BASELINE_METRICS = {
     "time_cost": "time_cost_s",
     "robot_collisions": "robot_collisions",
     "cubes_delivered": "cubes_delivered",
+    "return": "team_return",
 }
 
 
@@ -103,7 +104,7 @@ def baselines(program: Any, key: Any, n_episodes: int) -> dict[str, dict[str, fl
     """The random and scripted policies on the run's environment, for the final table.
 
     Returns {policy: {"<metric>_mean": ..., "<metric>_std": ..., "episodes": n}} with the
-    evaluation's metric names (time_cost, robot_collisions, cubes_delivered).
+    evaluation's metric names (time_cost, robot_collisions, cubes_delivered, return).
     """
     import jax
 

@@ -59,6 +59,7 @@ class EvalResult:
     truncated: np.ndarray
     capped: np.ndarray
     wall_s: float = float("nan")
+    team_return: np.ndarray | None = None  # undiscounted sum of info["team_reward"]
 
     @property
     def n_episodes(self) -> int:
@@ -87,13 +88,15 @@ class EvalResult:
             "obstacle_collisions",
             "cubes_delivered",
             "decisions",
-        ):
+        ) + (("team_return",) if self.team_return is not None else ()):
             mean, std = self.mean_std(name)
             out[name] = {"mean": mean, "std": std}
         return out
 
 
 def _fmt(result: EvalResult, metric: str, digits: int) -> str:
+    if getattr(result, metric) is None:
+        return "n/a"
     mean, std = result.mean_std(metric)
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
@@ -102,8 +105,8 @@ def markdown_table(results: Sequence[EvalResult]) -> str:
     """One row per evaluation: mean ± std over its episodes, plus how the episodes ended."""
     header = (
         "| scenario | policy | episodes | time cost (s) | robot collisions | cubes delivered "
-        "| decisions | all delivered | inactivity end |\n"
-        "|---|---|---|---|---|---|---|---|---|\n"
+        "| team return | decisions | all delivered | inactivity end |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in results:
@@ -111,6 +114,7 @@ def markdown_table(results: Sequence[EvalResult]) -> str:
         rows.append(
             f"| {r.scenario} | {r.policy} | {r.n_episodes} | {_fmt(r, 'time_cost_s', 1)} "
             f"| {_fmt(r, 'robot_collisions', 1)} | {_fmt(r, 'cubes_delivered', 1)} / {r.n_cubes} "
+            f"| {_fmt(r, 'team_return', 1)} "
             f"| {_fmt(r, 'decisions', 0)} | {int(r.terminated.sum())}/{r.n_episodes} "
             f"| {int(r.truncated.sum())}/{r.n_episodes}{capped} |"
         )
@@ -129,8 +133,9 @@ def run_episode(
       max_macro_steps: static safety cap on ``env.step`` calls.
 
     Returns:
-      dict of scalars: the ``COUNTER_KEYS`` of the final step, ``terminated``, ``truncated``,
-      ``capped`` (bool) and ``macro_steps`` (i32).
+      dict of scalars: the ``COUNTER_KEYS`` of the final step, ``team_return`` (f32, the
+      undiscounted sum of ``info["team_reward"]``), ``terminated``, ``truncated``, ``capped``
+      (bool) and ``macro_steps`` (i32).
     """
     k_reset, k_loop = jax.random.split(key)
     obs, state = env.reset(k_reset, params)
@@ -142,6 +147,7 @@ def run_episode(
         "cubes_delivered": jnp.int32(0),
         "decisions": jnp.int32(0),
     }
+    counters["team_return"] = jnp.float32(0.0)
     carry = (k_loop, obs, state, jnp.bool_(False), jnp.bool_(False), jnp.int32(0), counters)
 
     def cond(c):
@@ -149,11 +155,12 @@ def run_episode(
         return ~(term | trunc) & (t < max_macro_steps)
 
     def body(c):
-        key, obs, state, _, _, t, _ = c
+        key, obs, state, _, _, t, old = c
         key, k_pol, k_step = jax.random.split(key, 3)
         actions = policy(k_pol, obs, state, env)
         obs, state, _, term, trunc, info = env.step(k_step, state, actions, params)
         new = {k: jnp.asarray(info[k]).astype(counters[k].dtype) for k in COUNTER_KEYS}
+        new["team_return"] = old["team_return"] + jnp.asarray(info["team_reward"], jnp.float32)
         return (key, obs, state, jnp.asarray(term), jnp.asarray(trunc), t + 1, new)
 
     _, _, _, term, trunc, t, final = jax.lax.while_loop(cond, body, carry)
@@ -235,6 +242,7 @@ def evaluate(
         truncated=out["truncated"],
         capped=out["capped"],
         wall_s=wall,
+        team_return=out["team_return"].astype(np.float64),
     )
 
 

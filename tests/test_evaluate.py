@@ -55,6 +55,7 @@ class _FakeEnv:
             "obstacle_collisions": jnp.int32(0),
             "cubes_delivered": delivered,
             "decisions": 2 * t + jnp.sum(actions) * 0,
+            "team_reward": jnp.float32(0.5),  # per step: the return is 0.5 per step
         }
         _, fresh = self.reset(key, params)
         new = jax.tree.map(lambda a, b: jnp.where(term, a, b), fresh, _State(t, state.limit, 0))
@@ -76,6 +77,7 @@ def test_reads_the_final_step_of_each_episode():
     np.testing.assert_array_equal(res.decisions, 2 * limits)
     np.testing.assert_array_equal(res.cubes_delivered, limits // 2)
     np.testing.assert_array_equal(res.robot_collisions, limits // 3)
+    np.testing.assert_allclose(res.team_return, 0.5 * limits)  # summed over the episode's steps
     assert res.terminated.all() and not res.truncated.any() and not res.capped.any()
     mean, std = res.mean_std("time_cost_s")
     assert mean == pytest.approx(0.25 * limits.mean()) and std == pytest.approx(0.25 * limits.std())

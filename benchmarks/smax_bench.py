@@ -6,9 +6,11 @@
 For each (map, algo, number of vmapped seeds) the compiled ``sequence.train_until`` program
 (collect 8 episodes → add → one update of a 32-episode batch, GRU hidden 64) is compiled
 (timed apart), warmed up past learning start, then timed over ``--steps`` further env steps
-per seed. Only real (filled) env steps are counted; the padded steps after an episode ends
-are stepped too but not counted. ``--breakdown`` also times the two halves alone (one
-``collect`` of 8 episodes and one ``learn_step``) to say where the time goes.
+per seed. Only real (filled) env steps are counted (collection stops stepping after the
+10-step chunk in which the last episode ended). Seeds are vmapped with a named axis
+(``seed_axis``), so the loop predicates stay unbatched. ``--breakdown`` also times the parts
+alone for one seed: one ``collect`` of 8 episodes (random policy), one ``learn_step`` jitted
+on its own and the same ``learn_step`` inside a compiled ``fori_loop`` (the in-loop check).
 
 Reference (``../shared/anchors.md``, same kind of machine, unloaded): JaxMARL's QMIX on SMAX
 3s5z, GRU hidden 64, 780 env steps/s with one seed, 306 per seed with two vmapped seeds.
@@ -36,6 +38,7 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=3000, help="timed env steps per seed")
     p.add_argument("--envs", type=int, default=8)
     p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--time-buckets", type=int, default=4, help="as in experiments.smac_curves")
     p.add_argument("--breakdown", action="store_true")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/smax_bench.json"))
     return p.parse_args(argv)
@@ -52,6 +55,7 @@ def _trainer(args, map_name: str, algo: str):
         buffer=5000,
         steps=10 * args.steps,
         eps_anneal=None,
+        time_buckets=args.time_buckets,
     )
     return build(ns, map_name, algo)
 
@@ -64,7 +68,8 @@ def bench_loop(args, trainer, n_seeds: int) -> dict:
 
     keys = jax.random.split(jax.random.key(0), n_seeds)
     runner = jax.vmap(partial(sequence.init_runner, trainer))(keys)
-    fn = jax.jit(jax.vmap(partial(sequence.train_until, trainer), in_axes=(0, None)))
+    run = partial(sequence.train_until, trainer, seed_axis="seed")
+    fn = jax.jit(jax.vmap(run, in_axes=(0, None), axis_name="seed"))
     t0 = time.perf_counter()
     fn = fn.lower(runner, np.int32(0)).compile()
     compile_s = time.perf_counter() - t0
@@ -105,12 +110,26 @@ def bench_breakdown(args, trainer) -> dict:
     hp = HyperParams.from_config(trainer.cfg)
     learn = jax.jit(lambda r, k: sequence.learn_step(trainer, r, k, hp)[0])
     jax.block_until_ready(learn(runner, jax.random.key(3)))
+    k_loop = 5
+
+    def in_loop(r, key):
+        def body(i, c):
+            p, o, b, _ = sequence.learn_step(trainer, c, jax.random.fold_in(key, i), hp)
+            return c.replace(params=p, opt_state=o, buffer=b)
+
+        return jax.lax.fori_loop(0, k_loop, body, r).params
+
+    loop = jax.jit(in_loop)
+    jax.block_until_ready(loop(runner, jax.random.key(4)))
     out = {"filled_steps_per_collect": float(np.sum(np.asarray(eps.filled)))}
     for name, f, a in (("collect_s", col, runner.params), ("learn_step_s", learn, runner)):
         t0 = time.perf_counter()
         for i in range(5):
             jax.block_until_ready(f(a, jax.random.key(10 + i)))
         out[name] = (time.perf_counter() - t0) / 5
+    t0 = time.perf_counter()
+    jax.block_until_ready(loop(runner, jax.random.key(5)))
+    out["learn_step_in_loop_s"] = (time.perf_counter() - t0) / k_loop
     return out
 
 
@@ -122,7 +141,12 @@ def main(argv=None) -> dict:
     results = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
     results.update(
         reference={"jaxmarl_qmix_3s5z_hidden64_per_seed": JAXMARL_QMIX_3S5Z},
-        settings={"envs": args.envs, "batch": args.batch, "timed_steps": args.steps},
+        settings={
+            "envs": args.envs,
+            "batch": args.batch,
+            "timed_steps": args.steps,
+            "time_buckets": args.time_buckets,
+        },
         machine=f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start",
     )
     for m in args.maps:

@@ -17,7 +17,10 @@ SMAX map (3 marines vs 3 marines) and one without unit-type heterogeneity, as 2s
 Checkpoints: after every test point the vmapped runner state of the current (map, algo) is
 pickled to ``OUT/checkpoints/MAP__ALGO.pkl`` and finished runs are merged into the JSON, so
 ``--resume`` continues a killed or extended protocol (a larger ``--steps`` extends finished
-runs from their last checkpoint).
+runs from their last checkpoint). By default the replay buffers are left out (a few MB
+instead of 0.5-1.4 GB per run; PyMARL does not save replay either): a resumed run refills its
+buffer from empty, so it is not bit-identical to an uninterrupted one. ``--ckpt-replay`` saves
+the buffers too.
 Profiles: ``--quick`` (tests), the default CPU profile (``--steps 50000``) and the full
 protocol (``--steps 2000000 --eval-every 10000 --eval-episodes 32 --batch 128``).
 """
@@ -37,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 ALGOS = ("qrainbow", "qatten", "qmix", "vdn")
+SEED_AXIS = "seed"  # the vmap axis over seeds (sequence.train_until: seed_axis)
 MAPS = ("3s5z", "3s_vs_5z", "5m_vs_6m", "3m")
 PAPER_MAP = {"3m": "2s_vs_1sc", "3s5z": "3s5z", "3s_vs_5z": "3s_vs_5z", "5m_vs_6m": "5m_vs_6m"}
 # Qrainbow paper, Table II (SMAC test win rates, %)
@@ -68,10 +72,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--buffer", type=int, default=5000, help="replay capacity in episodes")
     p.add_argument("--eps-anneal", type=int, default=None, help="default min(100k, steps/2)")
     p.add_argument("--target-episodes", type=int, default=200, help="hard target period")
+    p.add_argument(
+        "--time-buckets",
+        type=int,
+        default=4,
+        help="unroll lengths the learner picks from (T/k .. T; 1 = always the full T)",
+    )
     p.add_argument("--agent", choices=("gru", "mlp"), default="gru")
     p.add_argument("--seed", type=int, default=0, help="base seed (seed k uses base + k)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--resume", action="store_true")
+    p.add_argument(
+        "--ckpt-replay",
+        action="store_true",
+        help="also pickle the replay buffers (exact resumption; 0.5-1.4 GB per run on the"
+        " large maps). Default: params, optimiser, target, keys and counters only (a few MB);"
+        " a resumed run refills its buffer from empty",
+    )
     p.add_argument("--label", default=None, help="budget label stored with the results")
     p.add_argument(
         "--report-only",
@@ -85,6 +102,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.seeds = min(args.seeds, 2)
         args.steps, args.eval_every, args.eval_episodes = 200, 100, 4
         args.envs, args.batch, args.buffer = 2, 2, 16
+        args.time_buckets = 1  # one unroll length: compiles fastest (buckets: test_smax)
         args.label = args.label or "quick (test profile)"
     args.maps = args.maps or list(MAPS)
     args.algos = args.algos or list(ALGOS)
@@ -141,6 +159,7 @@ def build(args: argparse.Namespace, map_name: str, algo: str):
         capacity=capacity,
         epsilon_anneal_steps=anneal,
         total_updates=updates,
+        time_buckets=getattr(args, "time_buckets", 4),
     )
     return sequence.build_trainer(cfg, env, settings)
 
@@ -166,8 +185,14 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
     trainer = build(args, map_name, algo)
     step = jax.jit(
         jax.vmap(
-            partial(sequence.train_and_evaluate, trainer, n_test=args.eval_episodes),
+            partial(
+                sequence.train_and_evaluate,
+                trainer,
+                n_test=args.eval_episodes,
+                seed_axis=SEED_AXIS,
+            ),
             in_axes=(0, None),
+            axis_name=SEED_AXIS,
         ),
         donate_argnums=0,
     )
@@ -177,7 +202,13 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
         with open(path, "rb") as f:
             ck = pickle.load(f)
     if ck is not None and ck["seeds"] == args.seeds:
-        runner = _unpack(_template(trainer, args), ck["runner"])
+        keys = jax.random.split(jax.random.key(args.seed), args.seeds)
+        fresh = jax.vmap(partial(sequence.init_runner, trainer))(keys)
+        has_replay = ck.get("replay", True)
+        runner = _unpack(_template(trainer, args, has_replay), ck["runner"])
+        if not has_replay:  # replay contents were not saved: refill from empty
+            runner = runner.replace(buffer=fresh.buffer)
+        del fresh
         points, wall, compile_s = ck["points"], ck["train_wall_s"], ck["compile_s"]
         print(f"[{map_name}/{algo}] resumed at {points[-1]['env_steps']}", flush=True)
     else:
@@ -205,8 +236,9 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
             f"loss {np.nanmean(m['loss']):.3f} ({wall:.0f}s)",
             flush=True,
         )
-        payload = dict(runner=_pack(runner), points=points, train_wall_s=wall)
-        _save(path, dict(payload, compile_s=compile_s, seeds=args.seeds))
+        saved = runner if args.ckpt_replay else runner.replace(buffer=None)
+        payload = dict(runner=_pack(saved), points=points, train_wall_s=wall)
+        _save(path, dict(payload, compile_s=compile_s, seeds=args.seeds, replay=args.ckpt_replay))
     return _record(args, points, wall, compile_s, runner)
 
 
@@ -235,13 +267,14 @@ def _unpack(template, leaves: list[np.ndarray]):
     return jax.tree.unflatten(treedef, out)
 
 
-def _template(trainer, args):
+def _template(trainer, args, with_replay: bool = True):
     import jax
 
     from qrainbow_jax import sequence
 
     keys = jax.random.split(jax.random.key(0), args.seeds)
-    return jax.eval_shape(jax.vmap(partial(sequence.init_runner, trainer)), keys)
+    shapes = jax.eval_shape(jax.vmap(partial(sequence.init_runner, trainer)), keys)
+    return shapes if with_replay else shapes.replace(buffer=None)
 
 
 def _point(steps: np.ndarray, m: dict) -> dict:
@@ -418,6 +451,7 @@ def main(argv: list[str] | None = None) -> dict:
         "target_episodes": args.target_episodes,
         "eps_anneal": args.eps_anneal or max(1, min(100_000, args.steps // 2)),
         "agent": args.agent,
+        "time_buckets": args.time_buckets,
     }
     results["command"] = "python -m experiments.smac_curves " + " ".join(argv or sys.argv[1:])
     results["machine"] = f"{platform.machine()} {os.cpu_count()} CPUs, {platform.python_version()}"
@@ -433,8 +467,8 @@ def main(argv: list[str] | None = None) -> dict:
             rec["stopped_at"] = args.stop_at
             rec["command"] = results["command"]
             results = _merge(jpath, results, m, a, rec)
-    results = _merge(jpath, results, None, None, None)
     results["last_invocation_wall_s"] = time.perf_counter() - t_all
+    results = _merge(jpath, results, None, None, None)
     write_table(results, args.out / "smax_winrates.md")
     write_figure(results, args.out / "smax_winrates.png")
     return results

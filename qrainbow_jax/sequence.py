@@ -29,12 +29,14 @@ Public API
     [collect ``settings.n_envs`` episodes ε-greedily → add → one learning step → target check].
 ``evaluate(trainer, params, key, n_episodes) -> {"win_rate", "return", "length"}`` (greedy).
 ``episode_masks``, ``sequence_td``, ``sequence_loss``, ``episode_priorities``: the loss pieces.
-Seeds are a vmap axis: ``jax.jit(jax.vmap(partial(train_chunk, trainer, n_iters=K)))``.
+Seeds are a vmap axis; name it and pass the name, which keeps the loop predicates unbatched:
+``jax.jit(jax.vmap(partial(train_until, trainer, seed_axis="seed"), (0, None), axis_name="seed"))``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import Any
 
 import flax.linen as nn
@@ -45,6 +47,7 @@ from flax import struct
 
 from qrainbow_jax import acting, losses, replay, targets
 from qrainbow_jax.config import LearnerConfig
+from qrainbow_jax.heads import VectorQHead
 from qrainbow_jax.learner import HyperParams, build_mixer, make_optimiser
 from qrainbow_jax.networks import GRUAgent, MLPAgent, agent_inputs
 from qrainbow_jax.smax import SmaxEnv
@@ -73,7 +76,10 @@ class LoopSettings:
     n_envs: episodes collected per iteration (PyMARL2: 8 parallel envs, 1 update each).
     capacity: buffer size in episodes (PyMARL2: 5000). epsilon_*: linear ε schedule over
     ``epsilon_anneal_steps`` env steps (PyMARL2: 1.0 → 0.05 over 100k). total_updates: the
-    length of PER's β annealing (β0 → β_final).
+    length of PER's β annealing (β0 → β_final). collect_chunk: collection steps per chunk
+    (episodes stop being stepped after the chunk in which the last one ended). time_buckets:
+    how many unroll lengths (T/k, 2T/k, .., T) the learner chooses from (``_loss_grads``; each
+    is compiled, so more buckets cost compile time).
     """
 
     n_envs: int = 8
@@ -82,9 +88,19 @@ class LoopSettings:
     epsilon_end: float = 0.05
     epsilon_anneal_steps: int = 100_000
     total_updates: int = 10_000
+    collect_chunk: int = 10
+    time_buckets: int = 1
 
     def __post_init__(self) -> None:
-        for f in ("n_envs", "capacity", "epsilon_anneal_steps", "total_updates"):
+        fields = (
+            "n_envs",
+            "capacity",
+            "epsilon_anneal_steps",
+            "total_updates",
+            "collect_chunk",
+            "time_buckets",
+        )
+        for f in fields:
             v = getattr(self, f)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"LoopSettings.{f}={v!r} must be an integer >= 1")
@@ -252,19 +268,55 @@ def unroll_q(trainer: Trainer, agent_params, batch: Episode) -> jax.Array:
     """Q over whole episodes, time-major. batch [B, ...] -> q f32[T+1, B, N, A].
 
     The GRU starts from zeros and resets on ``batch.reset[:, t]`` before consuming obs t.
+    Only the recurrence runs inside ``lax.scan``: the input layer, the GRU's input-side gates
+    and the head act on all T+1 steps at once (``_gru_scan``), the same function as stepping
+    ``GRUAgent`` (tested) at a fraction of the cost on XLA:CPU.
     """
     obs = jnp.swapaxes(batch.obs, 0, 1)  # [T+1, B, N, O]
     resets = jnp.swapaxes(batch.reset, 0, 1)  # [T+1, B]
     acts = jnp.swapaxes(batch.actions, 0, 1)  # [T, B, N]
     last = jnp.concatenate([jnp.full_like(acts[:1], -1), acts], axis=0)
-    h0 = jnp.zeros((*obs.shape[1:3], trainer.cfg.network.hidden_dim), jnp.float32)
+    x = _inputs(trainer, obs, last)  # [T+1, B, N, I]
+    if not trainer.recurrent:
+        return trainer.agent.apply(agent_params, x)[0]
+    hs = _gru_scan(agent_params["params"], x, resets)
+    agent = trainer.agent
+    head = VectorQHead(agent.n_actions, agent.dueling, agent.noisy, agent.sigma0, agent.n_quantiles)
+    return head.apply({"params": agent_params["params"]["head"]}, hs)
+
+
+def _dense(p, x):
+    return x @ p["kernel"] + p["bias"] if "bias" in p else x @ p["kernel"]
+
+
+def _gru_scan(p, x: jax.Array, resets: jax.Array) -> jax.Array:
+    """GRUAgent's fc1 → ReLU → flax GRUCell over time. x f32[T, B, N, I] -> h f32[T, B, N, H].
+
+    The three input-side gate projections are one matmul over all steps; the scan body holds
+    only h @ [W_hr | W_hz | W_hn] and the gate arithmetic (flax ``GRUCell`` equations).
+    """
+    g = p["gru"]
+    e = jax.nn.relu(_dense(p["fc1"], x))
+    w_i = jnp.concatenate([g[k]["kernel"] for k in ("ir", "iz", "in")], axis=-1)
+    b_i = jnp.concatenate([g[k]["bias"] for k in ("ir", "iz", "in")], axis=-1)
+    xi = e @ w_i + b_i  # [T, B, N, 3H]
+    w_h = jnp.concatenate([g[k]["kernel"] for k in ("hr", "hz", "hn")], axis=-1)
+    b_hn = g["hn"]["bias"]
+    hdim = b_hn.shape[-1]
 
     def step(h, inp):
-        o, la, r = inp
-        return agent_step(trainer, agent_params, h, o, la, r)
+        xi_t, r = inp
+        h = jnp.where(r[..., None, None], 0.0, h)
+        hh = h @ w_h
+        rg = jax.nn.sigmoid(xi_t[..., :hdim] + hh[..., :hdim])
+        zg = jax.nn.sigmoid(xi_t[..., hdim : 2 * hdim] + hh[..., hdim : 2 * hdim])
+        ng = jnp.tanh(xi_t[..., 2 * hdim :] + rg * (hh[..., 2 * hdim :] + b_hn))
+        h = (1.0 - zg) * ng + zg * h
+        return h, h
 
-    _, q = jax.lax.scan(step, h0, (obs, last, resets))
-    return q
+    h0 = jnp.zeros((*x.shape[1:-1], hdim), x.dtype)
+    _, hs = jax.lax.scan(step, h0, (xi, resets))
+    return hs
 
 
 # --------------------------------------------------------------------------------------------
@@ -367,22 +419,78 @@ def _episode_step(trainer: Trainer, params, epsilon, carry, inp):
     return (env_state, ob2, hidden, a, done_before | out.done), rec
 
 
-def run_episode(trainer: Trainer, params, key: jax.Array, epsilon) -> Episode:
-    """One ε-greedy episode from ``reset``, padded to T = episode_limit transitions."""
+def _chunk_len(limit: int, chunk: int) -> int:
+    """The largest divisor of ``limit`` that is <= ``chunk`` (the collection scan length)."""
+    return max(d for d in range(1, min(limit, chunk) + 1) if limit % d == 0)
+
+
+def _bcast(mask: jax.Array, x: jax.Array) -> jax.Array:
+    """``mask`` with trailing singleton axes to broadcast against ``x``."""
+    return mask.reshape(*mask.shape, *(1,) * (x.ndim - mask.ndim))
+
+
+def collect(
+    trainer: Trainer,
+    params,
+    key: jax.Array,
+    epsilon,
+    n_episodes: int,
+    seed_axis: str | None = None,
+) -> Episode:
+    """``n_episodes`` ε-greedy episodes from ``reset`` in parallel, padded to T = episode_limit.
+
+    Time runs in chunks of ``settings.collect_chunk`` steps (a ``lax.scan`` over the vmapped
+    episodes) inside a ``while_loop`` that stops after the chunk in which the last episode
+    ended, so padding costs at most one chunk instead of T − length steps. ``seed_axis``
+    names the caller's vmap axis over seeds: the stop test then waits for every seed
+    (``lax.pmax``), which keeps the loop predicate unbatched (a batched predicate would make
+    XLA select every carried record at every chunk). Padded transitions are zeros with
+    ``filled`` False; the per-step keys are those of one fixed-length scan, so the real steps
+    do not depend on the chunking.
+    """
     env = trainer.env
-    k_reset, k_steps = jax.random.split(key)
-    env_state, ob = env.reset(k_reset)
-    n, t = env.n_agents, env.episode_limit
-    hidden = jnp.zeros((n, trainer.cfg.network.hidden_dim), jnp.float32)
-    carry = (env_state, ob, hidden, jnp.full((n,), -1, jnp.int32), jnp.zeros((), jnp.bool_))
+    n, t_max = env.n_agents, env.episode_limit
+    length = _chunk_len(t_max, trainer.settings.collect_chunk)
+    n_chunks = t_max // length
+    keys = jax.random.split(key, n_episodes)
+    k_reset, k_steps = jax.vmap(jax.random.split, out_axes=1)(keys)
+    env_state, ob = jax.vmap(env.reset)(k_reset)
+    step_keys = jax.vmap(lambda k: jax.random.split(k, t_max))(k_steps)  # [E, T]
+    step_keys = jnp.swapaxes(step_keys, 0, 1).reshape(n_chunks, length, n_episodes)
+    hidden = jnp.zeros((n_episodes, n, trainer.cfg.network.hidden_dim), jnp.float32)
+    last = jnp.full((n_episodes, n), -1, jnp.int32)
+    carry = (env_state, ob, hidden, last, jnp.zeros((n_episodes,), jnp.bool_))
+    one = jax.vmap(partial(_episode_step, trainer, params, epsilon), in_axes=(0, (None, 0)))
 
-    def step(c, inp):
-        return _episode_step(trainer, params, epsilon, c, inp)
+    def chunk(c, i):
+        return jax.lax.scan(one, c, (i * length + jnp.arange(length), step_keys[i]))
 
-    inputs = (jnp.arange(t), jax.random.split(k_steps, t))
-    (_, last_ob, _, _, _), rec = jax.lax.scan(step, carry, inputs)
-    obs_seq, acts, rew, term, filled, reset, won = rec
-    cat = lambda seq, last: jnp.concatenate([seq, last[None]], axis=0)  # noqa: E731
+    rec_shape = jax.eval_shape(chunk, carry, 0)[1]
+    recs = jax.tree.map(lambda x: jnp.zeros((t_max, *x.shape[1:]), x.dtype), rec_shape)
+
+    def cond(s):
+        i, c, _ = s
+        running = ~jnp.all(c[4])
+        if seed_axis is not None:
+            running = jax.lax.pmax(running.astype(jnp.int32), seed_axis) > 0
+        return (i < n_chunks) & running
+
+    def body(s):
+        i, c, r = s
+        c, new = chunk(c, i)
+        real = new[4]  # filled f32[L, E]: zero the padding (the same under any seed layout)
+        new = jax.tree.map(lambda x: jnp.where(_bcast(real, x), x, jnp.zeros_like(x)), new)
+        put = lambda big, x: jax.lax.dynamic_update_slice_in_dim(big, x, i * length, 0)  # noqa: E731
+        return i + 1, c, jax.tree.map(put, r, new)
+
+    i_end, (_, last_ob, _, _, _), rec = jax.lax.while_loop(cond, body, (0, carry, recs))
+    obs_seq, acts, rew, term, filled, reset, won = jax.tree.map(
+        lambda x: jnp.swapaxes(x, 0, 1), rec
+    )
+    # the observation after step T-1 is real only where the episode ran that far
+    ran = (i_end == n_chunks) & filled[:, -1]
+    last_ob = jax.tree.map(lambda x: jnp.where(_bcast(ran, x), x, jnp.zeros_like(x)), last_ob)
+    cat = lambda seq, end: jnp.concatenate([seq, end[:, None]], axis=1)  # noqa: E731
     return Episode(
         obs=cat(obs_seq.obs, last_ob.obs),
         state=cat(obs_seq.state, last_ob.state),
@@ -392,20 +500,16 @@ def run_episode(trainer: Trainer, params, key: jax.Array, epsilon) -> Episode:
         reward=rew,
         terminated=term,
         filled=filled,
-        reset=cat(reset, jnp.zeros((), jnp.bool_)),
-        won=jnp.any(won),
+        reset=cat(reset, jnp.zeros((n_episodes,), jnp.bool_)),
+        won=jnp.any(won, axis=1),
     )
 
 
-def collect(trainer: Trainer, params, key: jax.Array, epsilon, n_episodes: int) -> Episode:
-    """``n_episodes`` episodes in parallel (vmap). -> Episode with a leading axis."""
-    keys = jax.random.split(key, n_episodes)
-    return jax.vmap(lambda k: run_episode(trainer, params, k, epsilon))(keys)
-
-
-def evaluate(trainer: Trainer, params, key: jax.Array, n_episodes: int) -> dict[str, jax.Array]:
+def evaluate(
+    trainer: Trainer, params, key: jax.Array, n_episodes: int, seed_axis: str | None = None
+) -> dict[str, jax.Array]:
     """Greedy test episodes: {"win_rate", "return", "length"} f32[] (means over episodes)."""
-    eps = collect(trainer, params, key, 0.0, n_episodes)
+    eps = collect(trainer, params, key, 0.0, n_episodes, seed_axis)
     return {
         "win_rate": jnp.mean(eps.won.astype(jnp.float32)),
         "return": jnp.mean(jnp.sum(eps.reward, axis=-1)),
@@ -423,12 +527,57 @@ def _beta(trainer: Trainer, updates: jax.Array) -> jax.Array:
     return r.beta0 + (r.beta_final - r.beta0) * frac
 
 
-def learn_step(trainer: Trainer, runner: RunnerState, key: jax.Array, hp: HyperParams):
+def bucket_lengths(trainer: Trainer) -> tuple[int, ...]:
+    """The unroll lengths the learner picks from (``settings.time_buckets`` of them, the last T)."""
+    t, k = trainer.env.episode_limit, trainer.settings.time_buckets
+    return tuple(sorted({-(-t * (i + 1) // k) for i in range(k)}))
+
+
+def prefix(batch: Episode, length: int) -> Episode:
+    """The first ``length`` transitions of every episode (and the observation after them)."""
+    if length == batch.actions.shape[1]:
+        return batch
+    obs_like = ("obs", "state", "features", "avail", "reset")
+    step_like = ("actions", "reward", "terminated", "filled")
+    cut = {f: getattr(batch, f)[:, : length + 1] for f in obs_like}
+    cut.update({f: getattr(batch, f)[:, :length] for f in step_like})
+    return batch.replace(**cut)
+
+
+def _loss_grads(trainer: Trainer, params, target_params, items: Episode, weights, hp, seed_axis):
+    """value_and_grad of ``sequence_loss``, unrolled only as far as the sampled episodes go.
+
+    Episodes are padded to T, but the masked loss, its gradient and the priorities do not
+    depend on steps past the longest sampled episode, so the unroll covers the shortest of
+    ``bucket_lengths`` that holds it (``lax.switch``; with ``seed_axis`` the longest over the
+    seeds, which keeps the switch a real branch under vmap instead of running every length).
+    """
+    grad_fn = jax.value_and_grad(sequence_loss, has_aux=True)
+    lengths = bucket_lengths(trainer)
+    if len(lengths) == 1:
+        return grad_fn(params, target_params, items, weights, hp, trainer)
+    used = jnp.max(jnp.sum(items.filled.astype(jnp.int32), axis=-1))
+    if seed_axis is not None:
+        used = jax.lax.pmax(used, seed_axis)
+    idx = jnp.searchsorted(jnp.asarray(lengths), used)  # first length >= used
+    branches = [
+        partial(lambda n, p, tp, it, w: grad_fn(p, tp, prefix(it, n), w, hp, trainer), n)
+        for n in lengths
+    ]
+    return jax.lax.switch(idx, branches, params, target_params, items, weights)
+
+
+def learn_step(
+    trainer: Trainer,
+    runner: RunnerState,
+    key: jax.Array,
+    hp: HyperParams,
+    seed_axis: str | None = None,
+):
     """Sample, one clipped optimiser step, new priorities. -> (params, opt_state, buffer, m)."""
     batch = trainer.buffer.sample(runner.buffer, key, _beta(trainer, runner.updates))
-    grad_fn = jax.value_and_grad(sequence_loss, has_aux=True)
-    (loss, aux), grads = grad_fn(
-        runner.params, runner.target_params, batch.items, batch.weights, hp, trainer
+    (loss, aux), grads = _loss_grads(
+        trainer, runner.params, runner.target_params, batch.items, batch.weights, hp, seed_axis
     )
     gnorm = optax.tree.norm(grads)
     clip = jnp.minimum(1.0, hp.grad_clip / (gnorm + 1e-6))
@@ -443,21 +592,26 @@ def _select(pred: jax.Array, new, old):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)
 
 
-def train_iteration(trainer: Trainer, runner: RunnerState, hp: HyperParams):
+def train_iteration(
+    trainer: Trainer, runner: RunnerState, hp: HyperParams, seed_axis: str | None = None
+):
     """Collect n_envs episodes, add them, learn once (when a batch fits), maybe copy target."""
     s = trainer.settings
     key, k_col, k_learn = jax.random.split(runner.key, 3)
     eps = acting.linear_epsilon(
         runner.env_steps, s.epsilon_start, s.epsilon_end, s.epsilon_anneal_steps
     )
-    episodes = collect(trainer, runner.params, k_col, eps, s.n_envs)
+    episodes = collect(trainer, runner.params, k_col, eps, s.n_envs, seed_axis)
     buf = trainer.buffer.add(runner.buffer, episodes)
     n_steps = jnp.sum(episodes.filled.astype(jnp.int32))
     runner = runner.replace(buffer=buf, key=key, env_steps=runner.env_steps + n_steps)
     ready = buf.size >= trainer.cfg.replay.batch_size
-    params, opt_state, buf2, m = learn_step(trainer, runner, k_learn, hp)
-    new = (params, opt_state, buf2)
-    params, opt_state, buf2 = _select(ready, new, (runner.params, runner.opt_state, buf))
+    params, opt_state, buf2, m = learn_step(trainer, runner, k_learn, hp, seed_axis)
+    # learn_step changes only the priorities: select those, never the stored episodes
+    new = (params, opt_state, buf2.replace(items=None))
+    old = (runner.params, runner.opt_state, buf.replace(items=None))
+    params, opt_state, buf2 = _select(ready, new, old)
+    buf2 = buf2.replace(items=buf.items)
     ep_before, ep_after = runner.episodes, runner.episodes + s.n_envs
     due = ready & (ep_after // hp.target_period > ep_before // hp.target_period)
     target = _select(due, params, runner.target_params)
@@ -473,7 +627,13 @@ def train_iteration(trainer: Trainer, runner: RunnerState, hp: HyperParams):
     return runner, jax.tree.map(lambda x: jnp.where(ready, x, jnp.nan), metrics)
 
 
-def train_chunk(trainer: Trainer, runner: RunnerState, n_iters: int, hp: HyperParams | None = None):
+def train_chunk(
+    trainer: Trainer,
+    runner: RunnerState,
+    n_iters: int,
+    hp: HyperParams | None = None,
+    seed_axis: str | None = None,
+):
     """``n_iters`` iterations under ``lax.scan``. -> (runner, metrics averaged over the chunk).
 
     ``hp`` defaults to ``HyperParams.from_config``; ``target_period`` counts EPISODES here
@@ -482,7 +642,7 @@ def train_chunk(trainer: Trainer, runner: RunnerState, n_iters: int, hp: HyperPa
     hp = HyperParams.from_config(trainer.cfg) if hp is None else hp
 
     def body(r, _):
-        return train_iteration(trainer, r, hp)
+        return train_iteration(trainer, r, hp, seed_axis)
 
     runner, ms = jax.lax.scan(body, runner, None, length=n_iters)
     return runner, jax.tree.map(jnp.nanmean, ms)
@@ -491,22 +651,34 @@ def train_chunk(trainer: Trainer, runner: RunnerState, n_iters: int, hp: HyperPa
 _LOGGED = ("loss", "td_abs_mean", "grad_norm", "train_win", "epsilon")
 
 
-def train_until(trainer: Trainer, runner: RunnerState, target_steps, hp: HyperParams | None = None):
+def train_until(
+    trainer: Trainer,
+    runner: RunnerState,
+    target_steps,
+    hp: HyperParams | None = None,
+    seed_axis: str | None = None,
+):
     """Iterate until ``runner.env_steps >= target_steps`` (traced: no recompiling per chunk).
 
-    Under ``vmap`` over seeds every seed stops at its own first iteration past the target (the
-    batched while loop freezes finished seeds). -> (runner, metrics: means over the learning
-    iterations of this call, NaN when none learned).
+    Under ``vmap`` over seeds, pass the vmap's ``axis_name`` as ``seed_axis``: every seed then
+    runs until the SLOWEST seed passes the target (``lax.pmin``), so seeds run the same number
+    of iterations and may overshoot by a few. Without it the batched while loop freezes
+    finished seeds by selecting the whole carried state, replay buffer included, at every
+    iteration (measured: 2 seeds cost more in total than 1). -> (runner, metrics: means over
+    the learning iterations of this call, NaN when none learned).
     """
     hp = HyperParams.from_config(trainer.cfg) if hp is None else hp
     zeros = {k: jnp.zeros((), jnp.float32) for k in _LOGGED}
 
     def cond(c):
-        return c[0].env_steps < target_steps
+        steps = c[0].env_steps
+        if seed_axis is not None:
+            steps = jax.lax.pmin(steps, seed_axis)
+        return steps < target_steps
 
     def body(c):
         r, sums, count = c
-        r, m = train_iteration(trainer, r, hp)
+        r, m = train_iteration(trainer, r, hp, seed_axis)
         ok = ~jnp.isnan(m["loss"])
         sums = {k: sums[k] + jnp.where(ok, m[k], 0.0) for k in _LOGGED}
         return r, sums, count + ok.astype(jnp.float32)
@@ -515,13 +687,15 @@ def train_until(trainer: Trainer, runner: RunnerState, target_steps, hp: HyperPa
     return runner, {k: sums[k] / jnp.where(count > 0, count, jnp.nan) for k in _LOGGED}
 
 
-def train_and_evaluate(trainer: Trainer, runner: RunnerState, target_steps, n_test: int):
+def train_and_evaluate(
+    trainer: Trainer, runner: RunnerState, target_steps, n_test: int, seed_axis: str | None = None
+):
     """``train_until`` then a greedy test on ``n_test`` episodes, in one program.
 
     -> (runner, {**train metrics, "test_win_rate", "test_return", "test_length"}).
     """
-    runner, m = train_until(trainer, runner, target_steps)
+    runner, m = train_until(trainer, runner, target_steps, seed_axis=seed_axis)
     key, k_test = jax.random.split(runner.key)
-    test = evaluate(trainer, runner.params, k_test, n_test)
+    test = evaluate(trainer, runner.params, k_test, n_test, seed_axis)
     m.update({f"test_{k}": v for k, v in test.items()})
     return runner.replace(key=key), m

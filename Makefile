@@ -42,15 +42,18 @@ format: $(STAMP)
 	$(PY) -m ruff format .
 	$(PY) -m ruff check --fix .
 
-# Environment and learner throughput (results in benchmarks/results/, tables: make report).
+# Environment, learner, end-to-end training and SMAX throughput (results in benchmarks/results/,
+# tables: make report). About an hour on 2 cores; bench-train / bench-smax run one part.
 bench: $(STAMP)
 	$(PY) -m benchmarks.env_bench
 	$(PY) -m benchmarks.learner_bench
+	$(PY) -m benchmarks.train_bench --seeds 1 8 64 --chunk 30 --reps 2 --profile
+	$(PY) -m benchmarks.smax_bench
 	$(PY) -m benchmarks.report
 
 # End-to-end training and SMAX throughput: slow on 2 cores (see README, Known gaps).
 bench-train: $(STAMP)
-	$(PY) -m benchmarks.train_bench
+	$(PY) -m benchmarks.train_bench --seeds 1 8 64 --chunk 30 --reps 2 --profile
 
 bench-smax: $(STAMP)
 	$(PY) -m benchmarks.smax_bench
@@ -58,9 +61,12 @@ bench-smax: $(STAMP)
 report: $(STAMP)
 	$(PY) -m benchmarks.report
 
-# Until the trainer meets its 5-minute budget (README, Known gaps), the default job is the
-# 20-episode scripted-versus-random evaluation of the default scenario, with pictures.
-train: scripted
+# The main job: Qrainbow on the default scenario, one seed, then a 20-episode evaluation beside
+# the random and scripted policies (about 5 minutes on 2 cores; README "Training").
+TRAIN_STEPS ?= 24000
+train: $(STAMP)
+	$(PY) -m experiments.train --scenario 4L-SmallEmpty --algo qrainbow --steps $(TRAIN_STEPS) \
+		--eval-every 0
 
 scripted: $(STAMP)
 	$(PY) -m experiments.evaluate_scripted --scenario 4L-SmallEmpty --episodes 20

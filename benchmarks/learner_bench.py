@@ -165,7 +165,12 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
-    results = {"_meta": machine_info()}
+    # Tasks not measured now keep their earlier rows (and the machine info they were taken with).
+    results = json.loads(args.out.read_text()) if args.out.exists() else {}
+    old_meta = results.pop("_meta", None)
+    if old_meta is not None and set(results) - set(args.tasks):
+        results[f"_meta_{'_'.join(sorted(set(results) - set(args.tasks)))}"] = old_meta
+    results = {"_meta": machine_info(), **results}
     for task in args.tasks:
         results[task] = {}
         for mixer in args.mixers:

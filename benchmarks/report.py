@@ -2,7 +2,7 @@
 
 Run as ``python -m benchmarks.report``; every figure it prints was written by one of the
 benchmark commands (``make bench``), so the README never carries a number by hand. The tables
-are the benchmarks' own (``env_bench.markdown``, ``learner_bench.table``).
+are the benchmarks' own (``env_bench.markdown``, ``learner_bench.table``, ``train_bench.table``).
 """
 
 from __future__ import annotations
@@ -19,9 +19,14 @@ def _meta_line(meta: dict) -> str:
 
 
 def main() -> None:
-    from benchmarks import env_bench, learner_bench
+    from benchmarks import env_bench, learner_bench, train_bench
 
-    for name, table in (("env.json", env_bench.markdown), ("learner.json", learner_bench.table)):
+    tables = (
+        ("env.json", env_bench.markdown),
+        ("learner.json", learner_bench.table),
+        ("train.json", train_bench.table),
+    )
+    for name, table in tables:
         path = RESULTS / name
         if not path.exists():
             print(f"## {name}: not measured yet (run `make bench`)\n")

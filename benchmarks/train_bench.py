@@ -154,20 +154,34 @@ def _child(args) -> None:
     print("RESULT " + json.dumps(out))
 
 
-def _table(rows: list[dict]) -> str:
+def table(data: dict) -> str:
+    """Markdown table of a ``train.json``: throughput per seed count and the gain of vmapping.
+
+    "vs separate runs" = total decisions/s of the S-seed program / decisions/s of one seed:
+    how many times faster S seeds train together than S one-seed runs back to back.
+    """
+    rows = data["runs"]
     base = rows[0]
     lines = [
-        "| seeds | envs/seed | replay/seed | decisions/s | updates/s | decisions/update "
-        "| s per seed-decision ratio vs 1 seed | peak RSS (MB) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| seeds | envs/seed | replay/seed | decisions/s (all seeds) | per seed | updates/s "
+        "(all seeds) | vs separate runs | compile + first chunk (s) | peak RSS (MB) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        ratio = (base["decisions_per_s"] * r["n_seeds"]) / r["decisions_per_s"]
+        gain = r["decisions_per_s"] / (base["decisions_per_s"] / base["n_seeds"])
         lines.append(
             f"| {r['n_seeds']} | {r['n_envs']} | {r['replay_capacity']} "
-            f"| {r['decisions_per_s']:.0f} | {r['updates_per_s']:.1f} "
-            f"| {r['decisions_per_update']:.2f} | {1.0 / ratio:.3f} | {r['peak_rss_mb']:.0f} |"
+            f"| {r['decisions_per_s']:.0f} | {r['decisions_per_s'] / r['n_seeds']:.1f} "
+            f"| {r['updates_per_s']:.1f} | ×{gain:.1f} | {r['compile_plus_first_chunk_s']:.0f} "
+            f"| {r['peak_rss_mb']:.0f} |"
         )
+    prof = base.get("profile")
+    if prof:
+        lines += [
+            "",
+            f"1 seed, parts timed alone: env macro-step (8 envs) {prof['env_step_ms']:.1f} ms, "
+            f"acting {prof['acting_ms']:.1f} ms, one learner update {prof['update_ms']:.1f} ms.",
+        ]
     return "\n".join(lines)
 
 
@@ -222,7 +236,7 @@ def main(argv: list[str] | None = None) -> None:
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
-    print(_table(rows))
+    print(table(result))
     if "profile" in base:
         print("profile (1 seed, ms per iteration):", json.dumps(base["profile"]))
     print(f"wrote {args.out}")

@@ -200,8 +200,13 @@ def default_learner_overrides() -> dict[str, Any]:
     Adam (the spec's alternative optimiser, algo-spec §8) instead of the reference SGD, global-norm
     clip 10, and the hard target update every 250 updates = 1000 robot decisions at
     ``train_freq=4`` (the reference period, which the learner counts in updates).
+    γ = 0.85 per primitive step: algo-spec §8 calibrates ``γ_prim ** median(dur) ≈ 0.85`` and
+    the grid world's median joint transition lasts 1 primitive step at 24 cells/m (mean 1.5-1.8;
+    ``python -m benchmarks.macro_durations``). With the uncalibrated 0.98 a 20k-decision run
+    learned to stand still: its evaluation episodes ended by inactivity after 19 s with 0.1 cubes.
     """
     return {
+        "gamma": 0.85,
         "optimiser": "adam",
         "lr": 5e-4,
         "adam_eps": 1.5e-4,

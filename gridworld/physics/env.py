@@ -23,6 +23,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gridworld.constants import (  # the reward and episode-end constants both simulators share
+    INACTIVITY_PER_ROBOT,
+    OBSTACLE_PENALTY,
+    PARTIAL_SCALE,
+    POINTLESS_DROP_PENALTY,
+    ROBOT_PENALTY,
+    SUCCESS_REWARD,
+)
 from gridworld.layouts import CUBE_SIZE, LAYOUTS, layout_geometry, offset_choices
 from gridworld.physics import effectors as fx
 from gridworld.physics.controller import Controller, begin_motion, controller_step, hold
@@ -37,12 +45,6 @@ from gridworld.physics.world import (
     robot_radius,
 )
 
-SUCCESS_REWARD = 1.0
-PARTIAL_SCALE = 2.0
-OBSTACLE_PENALTY = 0.25
-ROBOT_PENALTY = 1.0
-POINTLESS_DROP_PENALTY = 0.25
-INACTIVITY_PER_ROBOT = 100
 SETTLE_MAX_STEPS = 800
 SETTLE_MOTION = 0.0005
 SPAWN_TRIES = 10_000

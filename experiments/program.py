@@ -50,7 +50,7 @@ class Program:
         self.seeds = list(resolved["seed_values"])
         self.n_settings, self.n_seeds = len(configs), len(self.seeds)
         self.keys = jnp.stack([jax.random.key(s) for s in self.seeds])
-        self._init = jax.jit(self._over_members(self._init_members))
+        self._init = jax.jit(self._over_members(self.trainer.init))
         self._chunks: dict[int, Any] = {}
         self._evals: dict[int, Any] = {}
 
@@ -75,9 +75,6 @@ class Program:
             return jax.tree.map(unflat, out)
 
         return wrapped
-
-    def _init_members(self, key: jax.Array, hparams: Any) -> Any:
-        return self.trainer.init(key, hparams)
 
     # ---------------------------------------------------------------- state
     def _init_args(self) -> tuple[jax.Array, Any]:

@@ -22,7 +22,7 @@ def durations(scenario: str, policy_name: str, steps: int, seed: int) -> tuple[n
 
     env = gridworld.make(scenario)
     params = env.default_params
-    policy = {"random": policies.random_policy, "scripted": policies.scripted_policy}[policy_name]
+    policy = policies.BY_NAME[policy_name]
 
     @jax.jit
     def run(key):

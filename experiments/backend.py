@@ -110,7 +110,7 @@ def baselines(program: Any, key: Any, n_episodes: int) -> dict[str, dict[str, fl
 
     from gridworld import evaluate, policies
 
-    fns = {"random": policies.random_policy, "scripted": policies.scripted_policy}
+    fns = policies.BY_NAME
     out: dict[str, dict[str, float]] = {}
     for i, name in enumerate(BASELINES):
         res = evaluate.evaluate(

@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     chosen = POLICIES if args.policy is None else (args.policy,)
-    fns = {"scripted": policies.scripted_policy, "random": policies.random_policy}
+    fns = policies.BY_NAME
     key = jax.random.key(args.seed)
     results = []
     for k, name in enumerate(chosen):

@@ -516,3 +516,7 @@ def scripted_policy(key: jax.Array, obs: Any, state: Any, env: Any) -> jax.Array
         taken = taken | ((jnp.arange(t.cube_rc.shape[0]) == chosen) & obs.decide[i])
     actions = jnp.stack(actions).astype(jnp.int32)
     return jnp.where(obs.decide, actions, 0)
+
+
+# The baseline policies by name (evaluation commands, the trainer's baseline table, benchmarks).
+BY_NAME = {"random": random_policy, "scripted": scripted_policy}

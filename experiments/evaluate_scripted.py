@@ -83,9 +83,6 @@ def main(argv: list[str] | None = None) -> int:
     import gridworld
     from gridworld import evaluate, policies
 
-    scenarios = tuple(getattr(gridworld, "SCENARIOS", ()))
-    if scenarios and args.scenario not in scenarios:
-        parser.error(f"unknown --scenario {args.scenario!r}; allowed: {', '.join(scenarios)}")
     kwargs = {} if args.cells_per_metre is None else {"cells_per_metre": args.cells_per_metre}
     try:
         env = gridworld.make(args.scenario, **kwargs)

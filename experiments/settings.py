@@ -32,7 +32,11 @@ FORMAT = 1
 ENV_KEYS = ("cells_per_metre", "gamma_primitive", "primitive_steps_per_cell", "n_cubes")
 # Top-level options: name -> (default, help). The CLI and config files share these names.
 OPTIONS: dict[str, tuple[Any, str]] = {
-    "scenario": ("4L-SmallEmpty", "grid-world scenario (one of the paper's 16)"),
+    "scenario": (
+        "4L-SmallEmpty",
+        "grid-world scenario: one of the paper's 16, or any team composed the same way "
+        "(e.g. 1L-SmallEmpty, 3L1P-LargeEmpty)",
+    ),
     "algo": ("qrainbow", "algorithm preset"),
     "seeds": (1, "number of seeds S (seed values seed, seed+1, ...)"),
     "seed": (0, "first seed value"),
@@ -293,12 +297,12 @@ def resolve(
         out[name] = value
     for name in INT_OPTIONS:
         out[name] = _int_option(name, out[name])
-    from gridworld import SCENARIOS
+    from gridworld import parse_scenario
 
-    if out["scenario"] not in SCENARIOS:
-        raise ConfigError(
-            f"unknown --scenario {out['scenario']!r}; allowed: {', '.join(SCENARIOS)}"
-        )
+    try:
+        parse_scenario(out["scenario"])
+    except ValueError as err:
+        raise ConfigError(f"--scenario: {err}") from None
     algos = tuple(backend.ALGOS)
     if out["algo"] not in algos:
         raise ConfigError(f"unknown --algo {out['algo']!r}; allowed: {', '.join(algos)}")

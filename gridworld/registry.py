@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from gridworld import constants as C
 from gridworld import layouts
 from gridworld import tables as T
@@ -20,6 +22,7 @@ SCENARIOS = (
     "4R-LargeEmpty", "2L2P-LargeEmpty", "2L2P-LargeDoors", "2L2P-LargeRooms", "2L2T-LargeEmpty",
     "2L2T-LargeDoors",
 )  # fmt: skip
+TEAM_LETTERS = {"L": "lifting", "P": "pushing", "T": "throwing", "R": "rescue"}
 RESOLUTIONS = (24, 48, 96)
 OVERRIDES = ("gamma_primitive", "primitive_steps_per_cell", "n_cubes")
 
@@ -79,12 +82,31 @@ def make_custom(
     )
 
 
+def parse_scenario(name: str) -> tuple[tuple[str, ...], str]:
+    """``"<team>-<Layout>"`` -> (robot types, layout), e.g. ``"1L2P-SmallEmpty"``.
+
+    The team is counts and letters (L lifting, P pushing, T throwing, R rescue), as in the
+    paper's 16 names (``SCENARIOS``); any other composition of the six layouts works too.
+    """
+    team_code, sep, layout = str(name).partition("-")
+    groups = re.fullmatch(r"(?:[1-9][0-9]*[LPTR])+", team_code) if sep else None
+    if groups is None or layout not in layouts.LAYOUTS:
+        raise ValueError(
+            f"unknown scenario {name!r}; allowed: the paper's {', '.join(SCENARIOS)}, or any "
+            "'<counts><L|P|T|R>...-<layout>' such as '1L-SmallEmpty' with layout one of "
+            f"{', '.join(layouts.LAYOUTS)}"
+        )
+    team: list[str] = []
+    for count, letter in re.findall(r"([0-9]+)([LPTR])", team_code):
+        team += [TEAM_LETTERS[letter]] * int(count)
+    return _check_team(team), layout
+
+
 def make(name: str, cells_per_metre: int = 24, **overrides) -> GridWorld:
-    """One of the paper's 16 scenarios (``SCENARIOS``), e.g. ``make("4L-LargeDoors")``."""
-    if name not in SCENARIOS:
-        raise ValueError(f"unknown scenario {name!r}; allowed: {', '.join(SCENARIOS)}")
-    team, layout = name.split("-")
-    return make_custom(layout, TEAMS[team], cells_per_metre, name=name, **overrides)
+    """A scenario by name: one of the paper's 16 (``SCENARIOS``), e.g. ``make("4L-LargeDoors")``,
+    or any team composed the same way (``parse_scenario``), e.g. ``make("1L-SmallEmpty")``."""
+    team, layout = parse_scenario(name)
+    return make_custom(layout, team, cells_per_metre, name=name, **overrides)
 
 
 def make_from_grid(

@@ -68,9 +68,20 @@ def test_all_scenarios_build_with_static_shapes():
         assert env.state_shape[:2] == ((12, 24) if "Small" in name else (24, 24))
 
 
+def test_composed_scenario_names():
+    assert gridworld.parse_scenario("4L-LargeDoors") == (("lifting",) * 4, "LargeDoors")
+    team, layout = gridworld.parse_scenario("1L2P1T-SmallDivider")
+    assert team == ("lifting", "pushing", "pushing", "throwing") and layout == "SmallDivider"
+    env = gridworld.make("1L-SmallEmpty")
+    assert env.n_robots == 1 and env.robot_types == ("lifting",)
+
+
 def test_bad_names_and_parameters_raise():
-    with pytest.raises(ValueError, match="4L-SmallEmpty"):
-        gridworld.make("4L-Nowhere")
+    for bad in ("4L-Nowhere", "4X-SmallEmpty", "0L-SmallEmpty", "4L", "SmallEmpty"):
+        with pytest.raises(ValueError, match="paper's 4L-SmallEmpty.*such as '1L-SmallEmpty'"):
+            gridworld.make(bad)
+    with pytest.raises(ValueError, match="cannot be mixed"):
+        gridworld.make("1R1L-SmallEmpty")
     with pytest.raises(ValueError, match="LargeDoors"):
         gridworld.make_custom("Nowhere", ("lifting",))
     with pytest.raises(ValueError, match="pushing"):

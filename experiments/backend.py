@@ -55,7 +55,14 @@ def make_env(scenario: str, overrides: dict[str, Any]) -> tuple[Any, Any]:
 
 def build_trainer(env: Any, env_params: Any, learner: Any, train: qt.TrainConfig) -> Any:
     team, mixer = qt.build_networks(learner, env.robot_types, env.n_action_channels)
-    return qt.make_trainer(train, env, env_params, team, mixer)
+    guide = None
+    if train.guide_frac > 0:  # the scripted heuristic guides exploration (train.guide_frac)
+        from gridworld import policies
+
+        def guide(key, obs, state):
+            return policies.scripted_policy(key, obs, state, env)
+
+    return qt.make_trainer(train, env, env_params, team, mixer, guide)
 
 
 def hyperparams(learner: Any, train: qt.TrainConfig) -> qt.TrainHyperParams:

@@ -119,6 +119,10 @@ class TrainConfig:
       eps_start, eps_end, eps_decay_frac: ε-greedy schedule, linear over
         eps_decay_frac · total_decisions decisions (the default of ``hparams.eps_decay``;
         0.2 rather than the reference 0.1 because ``make train`` runs a short budget).
+      guide_frac: share of the exploratory (ε) actions taken from a guide policy (the grid
+        world's scripted heuristic, passed to ``make_trainer`` as ``guide``) instead of uniform
+        random actions; 0 (default, the paper's ε-greedy) needs no guide. Off-policy Q-learning
+        learns from these transitions like from any others; ε still decays to ``eps_end``.
       beta_decay_frac: β goes from replay.beta0 to replay.beta_final over this fraction.
       eval_episodes, eval_interval: episodes per evaluation (20) and robot decisions between
         evaluations (the CLI's schedule; the trainer only evaluates when asked).
@@ -137,6 +141,7 @@ class TrainConfig:
     eps_start: float = 1.0
     eps_end: float = 0.01
     eps_decay_frac: float = 0.2
+    guide_frac: float = 0.0
     beta_decay_frac: float = 1.0
     eval_episodes: int = 20
     eval_interval: int = 10_000
@@ -165,6 +170,7 @@ class TrainConfig:
         _number("eps_start", self.eps_start, 0.0, 1.0)
         _number("eps_end", self.eps_end, 0.0, 1.0)
         _number("eps_decay_frac", self.eps_decay_frac, 0.0, 1.0, lo_open=True)
+        _number("guide_frac", self.guide_frac, 0.0, 1.0)
         _number("beta_decay_frac", self.beta_decay_frac, 0.0, 1.0, lo_open=True)
         if self.eval_epsilon is not None:
             _number("eval_epsilon", self.eval_epsilon, 0.0, 1.0)
@@ -366,6 +372,7 @@ class _Static:
     team: Any
     mixer: Any
     buffer: Any
+    guide: Callable[[jax.Array, Any, Any], jax.Array] | None = None
 
     @property
     def per(self) -> bool:
@@ -452,16 +459,28 @@ def schedules(cfg: TrainConfig, hp: TrainHyperParams, decisions: jax.Array):
 
 
 def select(st: _Static, r: RunnerState, eps: jax.Array, key: jax.Array) -> jax.Array:
-    """Decentralised ε-greedy / noisy-greedy actions of the deciding agents, i32[E, N]."""
+    """Decentralised ε-greedy / noisy-greedy actions of the deciding agents, i32[E, N].
+
+    With ``cfg.guide_frac`` = g > 0 an exploring agent takes the guide's action with
+    probability g and a uniform random one otherwise: guide ε·g, random ε·(1 − g), greedy 1 − ε.
+    """
     agents = r.learner.params["agents"]
+    g = st.cfg.guide_frac
+    k_act, k_guide, k_coin = jax.random.split(key, 3)
+    eps_random = eps * (1.0 - g) / jnp.maximum(1.0 - eps * g, 1e-6)  # random | not guided
 
     def act(k, held, mask, decide, current):
         return acting.select_actions(
-            st.team, agents, held, mask, decide, current, eps, k, noisy=st.cfg.learner.noisy
+            st.team, agents, held, mask, decide, current, eps_random, k, noisy=st.cfg.learner.noisy
         )
 
-    keys = jax.random.split(key, st.cfg.n_envs)
-    return jax.vmap(act)(keys, r.held, r.obs.action_mask, r.obs.decide, r.actions)
+    keys = jax.random.split(k_act, st.cfg.n_envs)
+    actions = jax.vmap(act)(keys, r.held, r.obs.action_mask, r.obs.decide, r.actions)
+    if g == 0.0:
+        return actions
+    guided = jax.vmap(st.guide)(jax.random.split(k_guide, st.cfg.n_envs), r.obs, r.env_state)
+    coin = jax.random.uniform(k_coin, actions.shape) < eps * g
+    return jnp.where(coin & r.obs.decide, guided.astype(actions.dtype), actions)
 
 
 def act_and_step(st: _Static, env_params: Any, r: RunnerState, eps: jax.Array, key: jax.Array):
@@ -638,12 +657,25 @@ class Trainer:
 
 
 def make_trainer(
-    cfg: TrainConfig, env: Any, env_params: Any, team_networks: Any, mixer: Any
+    cfg: TrainConfig,
+    env: Any,
+    env_params: Any,
+    team_networks: Any,
+    mixer: Any,
+    guide: Callable[[jax.Array, Any, Any], jax.Array] | None = None,
 ) -> Trainer:
-    """Close the pure functions over the static parts and draw the jit boundaries."""
+    """Close the pure functions over the static parts and draw the jit boundaries.
+
+    ``guide(key, obs, env_state) -> i32[N]`` (one env) is the exploration guide that
+    ``cfg.guide_frac > 0`` needs."""
     if getattr(team_networks, "recurrent", False):
         raise ValueError("make_trainer: recurrent agents are not supported by this trainer yet")
-    st = _Static(cfg, env, team_networks, mixer, _make_buffer(cfg))
+    if cfg.guide_frac > 0 and guide is None:
+        raise ValueError(
+            f"TrainConfig.guide_frac={cfg.guide_frac!r} needs a guide policy; pass guide= or "
+            "set guide_frac=0"
+        )
+    st = _Static(cfg, env, team_networks, mixer, _make_buffer(cfg), guide)
 
     def init_one(key, hparams):
         return init_runner(st, env_params, key, hparams)

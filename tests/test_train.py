@@ -210,6 +210,28 @@ def test_storage_roundtrip_is_exact_on_grid_values():
     assert float(st.decode(st.encode(jnp.float32(0.3)))) == pytest.approx(0.3, abs=0.5 / 128)
 
 
+def test_guided_exploration_takes_the_guides_actions():
+    """guide_frac=1 at ε=1: every deciding agent takes the guide's action; no guide: an error."""
+    with pytest.raises(ValueError, match="guide_frac"):
+        T.TrainConfig(guide_frac=1.5)
+    cfg = tiny_cfg(guide_frac=1.0, eps_start=1.0, eps_end=1.0, learning_starts=1000)
+    team, mixer = T.build_networks(cfg.learner, ENV.robot_types, ENV.n_action_channels)
+    with pytest.raises(ValueError, match="needs a guide"):
+        T.make_trainer(cfg, ENV, ENV.default_params, team, mixer)
+    corner = S * S - 1
+
+    def guide(key, obs, state):  # always the last cell
+        return jnp.full((N,), corner, jnp.int32)
+
+    tr = T.make_trainer(cfg, ENV, ENV.default_params, team, mixer, guide)
+    keys, hps = T.make_runs(jax.random.key(3), [tr.default_hparams()], 1)
+    runner, _ = tr.jit_run_chunk(tr.jit_init(keys, hps), 4)
+    n = int(runner.buffer.size[0])
+    act, decide = runner.buffer.items.act[0, :n], runner.buffer.items.decide[0, :n]
+    assert n > 0 and bool(decide.any())
+    np.testing.assert_array_equal(np.asarray(act)[np.asarray(decide)], corner)
+
+
 # ------------------------------------------------------------------ runner
 
 

@@ -268,55 +268,152 @@ def unroll_q(trainer: Trainer, agent_params, batch: Episode) -> jax.Array:
     """Q over whole episodes, time-major. batch [B, ...] -> q f32[T+1, B, N, A].
 
     The GRU starts from zeros and resets on ``batch.reset[:, t]`` before consuming obs t.
-    Only the recurrence runs inside ``lax.scan``: the input layer, the GRU's input-side gates
-    and the head act on all T+1 steps at once (``_gru_scan``), the same function as stepping
-    ``GRUAgent`` (tested) at a fraction of the cost on XLA:CPU.
+    Only the recurrence runs inside ``lax.scan`` (``gru_recurrence``); the input layer, the
+    GRU's input-side gates and the head act on all T+1 steps at once as 2-D matmuls over
+    rows (see ``_rows``). The input layer runs on the batch-major observations with fc1's
+    kernel split by input part (``_fc1``), so neither the wide observations are transposed
+    nor the agent-id / last-action one-hots concatenated to them: the same function as
+    stepping ``GRUAgent`` (tested) at a fraction of the cost on XLA:CPU.
     """
-    obs = jnp.swapaxes(batch.obs, 0, 1)  # [T+1, B, N, O]
-    resets = jnp.swapaxes(batch.reset, 0, 1)  # [T+1, B]
-    acts = jnp.swapaxes(batch.actions, 0, 1)  # [T, B, N]
-    last = jnp.concatenate([jnp.full_like(acts[:1], -1), acts], axis=0)
-    x = _inputs(trainer, obs, last)  # [T+1, B, N, I]
+    acts = batch.actions  # [B, T, N]
+    last = jnp.concatenate([jnp.full_like(acts[:, :1], -1), acts], axis=1)  # [B, T+1, N]
     if not trainer.recurrent:
-        return trainer.agent.apply(agent_params, x)[0]
-    hs = _gru_scan(agent_params["params"], x, resets)
-    agent = trainer.agent
-    head = VectorQHead(agent.n_actions, agent.dueling, agent.noisy, agent.sigma0, agent.n_quantiles)
-    return head.apply({"params": agent_params["params"]["head"]}, hs)
-
-
-def _dense(p, x):
-    return x @ p["kernel"] + p["bias"] if "bias" in p else x @ p["kernel"]
-
-
-def _gru_scan(p, x: jax.Array, resets: jax.Array) -> jax.Array:
-    """GRUAgent's fc1 → ReLU → flax GRUCell over time. x f32[T, B, N, I] -> h f32[T, B, N, H].
-
-    The three input-side gate projections are one matmul over all steps; the scan body holds
-    only h @ [W_hr | W_hz | W_hn] and the gate arithmetic (flax ``GRUCell`` equations).
-    """
+        x = _inputs(trainer, batch.obs, last)  # [B, T+1, N, I]
+        return jnp.swapaxes(_rows(lambda r: trainer.agent.apply(agent_params, r)[0], x), 0, 1)
+    p = agent_params["params"]
     g = p["gru"]
-    e = jax.nn.relu(_dense(p["fc1"], x))
+    e = jnp.swapaxes(_fc1(trainer, p["fc1"], batch.obs, last), 0, 1)  # [T+1, B, N, H]
+    lead = e.shape[:-1]
     w_i = jnp.concatenate([g[k]["kernel"] for k in ("ir", "iz", "in")], axis=-1)
     b_i = jnp.concatenate([g[k]["bias"] for k in ("ir", "iz", "in")], axis=-1)
-    xi = e @ w_i + b_i  # [T, B, N, 3H]
+    xi = (e.reshape(-1, e.shape[-1]) @ w_i).reshape(lead[0], -1, w_i.shape[-1])  # bias: in-loop
     w_h = jnp.concatenate([g[k]["kernel"] for k in ("hr", "hz", "hn")], axis=-1)
-    b_hn = g["hn"]["bias"]
-    hdim = b_hn.shape[-1]
+    resets = jnp.repeat(jnp.swapaxes(batch.reset, 0, 1), lead[2], axis=1)  # [T+1, B·N]
+    hs = gru_recurrence(w_h, b_i, g["hn"]["bias"], xi, resets)  # [T+1, B·N, H], rows (b, n)
+    agent = trainer.agent
+    head = VectorQHead(agent.n_actions, agent.dueling, agent.noisy, agent.sigma0, agent.n_quantiles)
+    q = head.apply({"params": p["head"]}, hs.reshape(-1, hs.shape[-1]))
+    return q.reshape(*lead, *q.shape[1:])
+
+
+def _fc1(trainer: Trainer, p, obs: jax.Array, last: jax.Array) -> jax.Array:
+    """ReLU(fc1([obs, one_hot(id), one_hot(last)])) without building the concatenation.
+
+    obs f32[..., N, O], last i32[..., N] -> f32[..., N, H]. The kernel's rows split by input
+    part: obs rows as one 2-D matmul, the id rows added per agent (one_hot(i) · W = W[i]) and
+    the last-action rows as a one-hot matmul (all zeros for "none"): the same value as
+    ``agent_inputs`` then Dense, up to float rounding.
+    """
+    env, net = trainer.env, trainer.cfg.network
+    n, o = env.n_agents, env.obs_dim
+    k = p["kernel"]
+    y = _rows(lambda r: r @ k[:o], obs)
+    if net.obs_agent_id:
+        y = y + k[o : o + n]
+    if net.obs_last_action:
+        w_a = k[o + n * net.obs_agent_id :]
+        y = y + _rows(lambda r: r @ w_a, jax.nn.one_hot(last, env.n_actions, dtype=obs.dtype))
+    return jax.nn.relu(y + p["bias"])
+
+
+def _rows(f, x: jax.Array) -> jax.Array:
+    """``f`` on x f32[..., I] flattened to 2-D rows, reshaped back: f32[..., *out].
+
+    XLA:CPU computes a Dense kernel's gradient over a 4-D input (a dot contracting three axes)
+    about 6x slower than over the same rows as one 2-D matrix (measured: 79 vs 13 ms for
+    fc1 on a 3s5z batch).
+    """
+    y = f(x.reshape(-1, x.shape[-1]))
+    return y.reshape(*x.shape[:-1], *y.shape[1:])
+
+
+def _split3(a: jax.Array):
+    h = a.shape[-1] // 3
+    return a[..., :h], a[..., h : 2 * h], a[..., 2 * h :]
+
+
+def _gru_loop(w_h, b_i, b_hn, xi, resets, keep_hh: bool):
+    """The recurrence of flax ``GRUCell`` from h = 0. -> hs f32[T, M, H] (and h·W_h if keep_hh).
+
+    ``optimization_barrier`` on the per-step slices: XLA:CPU otherwise fuses the scan's
+    dynamic slice of ``xi`` (and the stacking of the outputs) into the gate arithmetic and
+    emits slow code for it (measured on [101, 256, 192]: 41 ms per forward unroll, 17 with
+    the barriers). The input bias ``b_i`` is added here, fused into the gates, instead of in
+    a separate pass over the whole [T, M, 3H] array.
+    """
+    hdim = w_h.shape[0]
 
     def step(h, inp):
-        xi_t, r = inp
-        h = jnp.where(r[..., None, None], 0.0, h)
+        x, r = jax.lax.optimization_barrier(inp)
+        h = jnp.where(r[:, None], 0.0, h)
         hh = h @ w_h
-        rg = jax.nn.sigmoid(xi_t[..., :hdim] + hh[..., :hdim])
-        zg = jax.nn.sigmoid(xi_t[..., hdim : 2 * hdim] + hh[..., hdim : 2 * hdim])
-        ng = jnp.tanh(xi_t[..., 2 * hdim :] + rg * (hh[..., 2 * hdim :] + b_hn))
+        xr, xz, xn = _split3(x + b_i)
+        hr, hz, hn = _split3(hh)
+        rg = jax.nn.sigmoid(xr + hr)
+        zg = jax.nn.sigmoid(xz + hz)
+        ng = jnp.tanh(xn + rg * (hn + b_hn))
         h = (1.0 - zg) * ng + zg * h
-        return h, h
+        return h, jax.lax.optimization_barrier((h, hh) if keep_hh else h)
 
-    h0 = jnp.zeros((*x.shape[1:-1], hdim), x.dtype)
-    _, hs = jax.lax.scan(step, h0, (xi, resets))
-    return hs
+    h0 = jnp.zeros((xi.shape[1], hdim), xi.dtype)
+    return jax.lax.scan(step, h0, (xi, resets))[1]
+
+
+@jax.custom_vjp
+def gru_recurrence(w_h, b_i, b_hn, xi, resets):
+    """GRU over time from a zero state, resetting h to 0 where ``resets`` before step t.
+
+    w_h f32[H, 3H] = [W_hr | W_hz | W_hn], b_i f32[3H] = [b_ir | b_iz | b_in], b_hn f32[H],
+    xi f32[T, M, 3H] (the input-side projections x·W_i, bias not added), resets bool[T, M]
+    -> hs f32[T, M, H]. With x = xi + b_i, gates as flax
+    ``GRUCell``: r = σ(x_r + h·W_hr), z = σ(x_z + h·W_hz), n = tanh(x_n + r ⊙ (h·W_hn + b_hn)),
+    h' = (1 − z) ⊙ n + z ⊙ h. The VJP is written out (``_gru_bwd``): its reverse scan carries
+    only dL/dh, and everything that is not recurrent (gate derivatives, dW_h, db_hn, dxi) runs
+    on all T steps at once outside the loop, where autodiff's transposed scan put it inside.
+    """
+    return _gru_loop(w_h, b_i, b_hn, xi, resets, keep_hh=False)
+
+
+def _gru_fwd(w_h, b_i, b_hn, xi, resets):
+    hs, hh = _gru_loop(w_h, b_i, b_hn, xi, resets, keep_hh=True)
+    return hs, (w_h, b_i, b_hn, xi, resets, hs, hh)
+
+
+def _gru_bwd(res, d_hs):
+    w_h, b_i, b_hn, xi, resets, hs, hh = res
+    hdim = w_h.shape[0]
+    h_prev = jnp.concatenate([jnp.zeros_like(hs[:1]), hs[:-1]], axis=0)
+    h_prev = jnp.where(resets[..., None], 0.0, h_prev)  # the h each step consumed
+    xr, xz, xn = _split3(xi + b_i)
+    hr, hz, hn = _split3(hh)
+    rg = jax.nn.sigmoid(xr + hr)
+    zg = jax.nn.sigmoid(xz + hz)
+    hn_b = hn + b_hn
+    ng = jnp.tanh(xn + rg * hn_b)
+    d_an = (1.0 - zg) * (1.0 - ng * ng)  # ∂h'/∂(n's pre-activation)
+    # ∂h'/∂(h·W_h) per gate: dh ⊙ coef gives dL/d(h·W_h) for the r, z and n thirds
+    coef = jnp.concatenate(
+        [d_an * hn_b * rg * (1.0 - rg), (h_prev - ng) * zg * (1.0 - zg), d_an * rg], axis=-1
+    )
+    w_t = w_h.T
+
+    def step(d_next, inp):
+        g_t, c_t, z_t, r_t = jax.lax.optimization_barrier(inp)
+        dh = d_next + g_t  # total dL/dh_t
+        d_hh = jnp.concatenate([dh, dh, dh], axis=-1) * c_t
+        d_prev = dh * z_t + d_hh @ w_t
+        return jnp.where(r_t[:, None], 0.0, d_prev), jax.lax.optimization_barrier(dh)
+
+    _, dh = jax.lax.scan(step, jnp.zeros_like(hs[0]), (d_hs, coef, zg, resets), reverse=True)
+    d_hh = jnp.concatenate([dh, dh, dh], axis=-1) * coef
+    d_xi = jnp.concatenate([d_hh[..., : 2 * hdim], dh * d_an], axis=-1)
+    rows = lambda a: a.reshape(-1, a.shape[-1])  # noqa: E731
+    d_w = jax.lax.dot_general(rows(h_prev), rows(d_hh), (((0,), (0,)), ((), ())))
+    d_bn = jnp.sum(rows(d_hh[..., 2 * hdim :]), axis=0)
+    return d_w, jnp.sum(rows(d_xi), axis=0), d_bn, d_xi, None
+
+
+gru_recurrence.defvjp(_gru_fwd, _gru_bwd)
 
 
 # --------------------------------------------------------------------------------------------

@@ -237,6 +237,77 @@ def test_unroll_q_matches_stepping_the_agent(fake):
         np.testing.assert_allclose(q[t], q_t, rtol=1e-5, atol=1e-5)
 
 
+def _stepped_unroll(tr, agent_params, batch):
+    """Reference for ``unroll_q``: ``agent_step`` (the acting path, flax modules) over time."""
+    last = jnp.concatenate([jnp.full_like(batch.actions[:, :1], -1), batch.actions], axis=1)
+
+    def step(h, t):
+        return sequence.agent_step(
+            tr, agent_params, h, batch.obs[:, t], last[:, t], batch.reset[:, t]
+        )
+
+    h0 = jnp.zeros((batch.obs.shape[0], N, tr.cfg.network.hidden_dim))
+    return jax.lax.scan(step, h0, jnp.arange(batch.obs.shape[1]))[1]
+
+
+@pytest.mark.parametrize("algo", ["qrainbow", "qmix"])
+def test_sequence_gradients_match_autodiff_of_stepping_the_agent(algo, monkeypatch):
+    """The learner's fast unroll (split fc1, hand-written GRU VJP) gives autodiff's gradients.
+
+    Reference: the same loss with ``unroll_q`` replaced by stepping ``GRUAgent`` under
+    ``lax.scan`` and differentiated by JAX; resets inside the episodes and padding included.
+    """
+    tr = _fake_trainer(algo)
+    params = sequence.init_params(tr, jax.random.key(11))
+    ep = _episodes(jax.random.key(12), end=5, terminal=False)
+    ep = ep.replace(reset=ep.reset.at[0, 3].set(True))
+    fast = jax.jit(partial(_loss_and_grads, tr))(params, ep)
+    monkeypatch.setattr(sequence, "unroll_q", _stepped_unroll)
+    ref = jax.jit(partial(_loss_and_grads, tr))(params, ep)
+    np.testing.assert_allclose(fast[0], ref[0], rtol=1e-5)
+    np.testing.assert_allclose(fast[1], ref[1], rtol=1e-5, atol=1e-6)
+    jax.tree.map(
+        lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6), fast[2], ref[2]
+    )
+    assert float(jnp.abs(fast[2]["agents"]["params"]["gru"]["hn"]["bias"]).max()) > 0
+
+
+def test_gru_recurrence_vjp_matches_autodiff():
+    """``gru_recurrence``'s written-out VJP equals JAX's autodiff of the plain recurrence."""
+    m, h = 5, 4
+    ks = jax.random.split(jax.random.key(13), 6)
+    w_h = 0.5 * jax.random.normal(ks[0], (h, 3 * h))
+    b_i, b_hn = jax.random.normal(ks[1], (3 * h,)), jax.random.normal(ks[2], (h,))
+    xi = jax.random.normal(ks[3], (7, m, 3 * h))
+    resets = jax.random.bernoulli(ks[4], 0.2, (7, m)).at[0].set(True)
+    target = jax.random.normal(ks[5], (7, m, h))
+
+    def plain(w_h, b_i, b_hn, xi):
+        def step(hid, inp):
+            x, r = inp
+            hid = jnp.where(r[:, None], 0.0, hid)
+            hh = hid @ w_h
+            x = x + b_i
+            rg = jax.nn.sigmoid(x[:, :h] + hh[:, :h])
+            zg = jax.nn.sigmoid(x[:, h : 2 * h] + hh[:, h : 2 * h])
+            ng = jnp.tanh(x[:, 2 * h :] + rg * (hh[:, 2 * h :] + b_hn))
+            hid = (1.0 - zg) * ng + zg * hid
+            return hid, hid
+
+        return jax.lax.scan(step, jnp.zeros((m, h)), (xi, resets))[1]
+
+    def loss(f, *args):
+        return jnp.sum((f(*args) - target) ** 2)
+
+    fast = partial(sequence.gru_recurrence, resets=resets)
+    args = (w_h, b_i, b_hn, xi)
+    np.testing.assert_allclose(fast(*args), plain(*args), rtol=1e-6, atol=1e-6)
+    g_fast = jax.grad(partial(loss, fast), argnums=(0, 1, 2, 3))(*args)
+    g_ref = jax.grad(partial(loss, plain), argnums=(0, 1, 2, 3))(*args)
+    for a, b in zip(g_fast, g_ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_time_buckets_change_nothing():
     """Unrolling only the prefix that holds the sampled episodes gives the same update."""
     one, two = _fake_trainer(), _fake_trainer()
@@ -250,7 +321,9 @@ def test_time_buckets_change_nothing():
         return sequence.learn_step(tr, r, jax.random.key(1), _hp(tr))
 
     a, b = jax.jit(partial(step, one))(), jax.jit(partial(step, two))()
-    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), a, b)
+    # float rounding only: the gradient sums run over a different number of rows, and the
+    # first Adam step turns a 1e-7 relative gradient difference into ~1e-5 on a parameter
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6), a, b)
 
 
 def test_episode_priority_formula():

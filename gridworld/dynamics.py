@@ -61,42 +61,76 @@ def step_delta(st: EnvStatic, k: jax.Array, head: jax.Array) -> jax.Array:
     return k[..., None] * DELTAS[head]
 
 
-def _trace(
-    st: EnvStatic, row: jax.Array, start: jax.Array, head: jax.Array
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Walk down the distance field ``row`` (i32[n], target at 0) from ``start`` i32[2].
+def _trace_impl(st: EnvStatic, rows, start, head, go):
+    """``_trace`` of R robots at once (rows i32[R, n], start i32[R, 2], head i32[R], go bool[R]).
+
+    One loop for all R robots, until every one has stopped: a robot that has stopped (or does
+    not ``go``) keeps writing its last cell and cost into the next slot, which is what the
+    fill after the loop writes there anyway, so each robot's result is its own walk's."""
+    n_r, n_slots = rows.shape[0], st.path_slots
+    path0 = jnp.zeros((n_r, n_slots, 2), jnp.int32).at[:, 0].set(start)
+    cost0 = jnp.zeros((n_r, n_slots), jnp.int32)
+
+    def body(carry):
+        k, cur, h, done, length, acc, path, cost = carry
+        nb = cur[:, None, :] + DELTAS[None]  # [R, 8, 2]
+        d_nb = jnp.where(
+            in_room(st, nb), jnp.take_along_axis(rows, flat(st, nb), axis=1), C.UNREACHABLE
+        )
+        d_cur = jnp.take_along_axis(rows, flat(st, cur)[:, None], axis=1)  # [R, 1]
+        opt = (d_nb + STEP_COST == d_cur) & (d_cur < C.UNREACHABLE)
+        best = jnp.argmin(jnp.where(opt, ANGLE_STEPS[h], 99), axis=1)
+        ok = jnp.take_along_axis(opt, best[:, None], axis=1)[:, 0] & ~done
+        nxt = jnp.take_along_axis(nb, best[:, None, None], axis=1)[:, 0]
+        cur = jnp.where(ok[:, None], nxt, cur)
+        acc = acc + jnp.where(ok, STEP_COST[best], 0)
+        path = jax.lax.dynamic_update_slice(path, cur[:, None, :], (0, k + 1, 0))
+        cost = jax.lax.dynamic_update_slice(cost, acc[:, None], (0, k + 1))
+        return k + 1, cur, jnp.where(ok, best, h), done | ~ok, length + ok, acc, path, cost
+
+    def cond(carry):
+        return (carry[0] < n_slots - 1) & ~jnp.all(carry[3])
+
+    zero = jnp.zeros((n_r,), jnp.int32)
+    init = (jnp.int32(0), start, head, ~go, zero, zero, path0, cost0)
+    _, _, _, _, length, _, path, cost = jax.lax.while_loop(cond, body, init)
+    # stops after the last cell: slots beyond repeat it (as a full-length walk would)
+    beyond = jnp.arange(n_slots)[None, :] > length[:, None]
+    last = jnp.take_along_axis(path, length[:, None, None], axis=1)  # [R, 1, 2]
+    path = jnp.where(beyond[..., None], last, path)
+    cost = jnp.where(beyond, jnp.take_along_axis(cost, length[:, None], axis=1), cost)
+    return path, cost, length
+
+
+def _trace(st: EnvStatic, rows, start, head, go):
+    """Walk down the distance fields ``rows`` (i32[R, n], each robot's target at 0) from
+    ``start`` i32[R, 2] with headings ``head`` i32[R], for the robots that ``go`` bool[R]
+    (the others' results are meaningless).
 
     Among the neighbours that stay on a shortest path the one closest in angle to the current
     heading is taken, so open-space paths are straight-then-diagonal with a single turn.
-    Returns path i32[L, 2], cumulative cost i32[L], and the index of the last cell.
-    """
-    n_slots = st.path_slots
-    path0 = jnp.zeros((n_slots, 2), jnp.int32).at[0].set(start)
-    cost0 = jnp.zeros((n_slots,), jnp.int32)
+    Returns path i32[R, L, 2], cumulative cost i32[R, L], and the index of the last cell i32[R].
 
-    def body(carry):
-        k, cur, h, done, length, path, cost = carry
-        nb = cur[None, :] + DELTAS
-        d_nb = jnp.where(in_room(st, nb), row[flat(st, nb)], C.UNREACHABLE)
-        d_cur = row[flat(st, cur)]
-        opt = (d_nb + STEP_COST == d_cur) & (d_cur < C.UNREACHABLE)
-        best = jnp.argmin(jnp.where(opt, ANGLE_STEPS[h], 99))
-        ok = opt[best] & ~done
-        cur = jnp.where(ok, nb[best], cur)
-        path = path.at[k + 1].set(cur)
-        cost = cost.at[k + 1].set(cost[k] + jnp.where(ok, STEP_COST[best], 0))
-        return k + 1, cur, jnp.where(ok, best, h), done | ~ok, length + ok, path, cost
+    Batching rule (``jax.custom_batching.custom_vmap``): under ``vmap`` the batch axis is
+    folded into R, so the robots of all envs share one loop (no per-env masking of the path
+    buffers at every slot, and the slot index stays a scalar)."""
 
-    def cond(carry):
-        return (carry[0] < n_slots - 1) & ~carry[3]
+    def many(rows, start, head, go):
+        return _trace_impl(st, rows, start, head, go)
 
-    init = (jnp.int32(0), start, head, jnp.array(False), jnp.int32(0), path0, cost0)
-    _, _, _, _, length, path, cost = jax.lax.while_loop(cond, body, init)
-    # stops after the last cell: slots beyond repeat it (as a full-length walk would)
-    beyond = jnp.arange(n_slots) > length
-    path = jnp.where(beyond[:, None], path[length], path)
-    cost = jnp.where(beyond, cost[length], cost)
-    return path, cost, length
+    f = jax.custom_batching.custom_vmap(many)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, *args):
+        args = [
+            x if b else jnp.broadcast_to(x, (axis_size, *x.shape))
+            for x, b in zip(args, in_batched, strict=True)
+        ]
+        r = args[0].shape[1]
+        out = _trace(st, *[x.reshape((axis_size * r, *x.shape[2:])) for x in args])
+        return tuple(x.reshape((axis_size, r, *x.shape[1:])) for x in out), (True, True, True)
+
+    return f(rows, start, head, go)
 
 
 def _stop_index(st: EnvStatic, path: jax.Array, length: jax.Array, target: jax.Array):
@@ -138,7 +172,7 @@ def plan(
     cls = jnp.asarray(st.cls)
     goal = params.nearest[cls, state.variant, flat(st, target)]
     rows = params.dist[cls, state.variant, goal].astype(jnp.int32)  # [N, n]
-    path, cost, length = jax.vmap(lambda r, p, h: _trace(st, r, p, h))(rows, state.pos, state.head)
+    path, cost, length = _trace(st, rows, state.pos, state.head, dec)
     stop = _stop_index(st, path, length, target)
     stop_cell = jnp.take_along_axis(path, stop[:, None, None], axis=1)[:, 0]
     last_head = heading_towards(state.pos, stop_cell, state.head)
@@ -342,17 +376,16 @@ def push_cubes(st: EnvStatic, params: EnvParams, state: State, moved: jax.Array)
     lead = leading_cell(st, state, state.pos, state.head)
     free = _free_for(st, state, kept_cube(st, state))
 
-    def body(i, cube_pos):
-        disp, ok = push_one(st, params, state.variant, cube_pos, free[i], lead[i], state.head[i])
-        return cube_pos + jnp.where(moved[i] & ok, disp, 0)
+    v = state.variant
+
+    def pushes(cube_pos):
+        for i in range(st.n_robots):  # unrolled: N is small, a fori_loop costs more under vmap
+            disp, ok = push_one(st, params, v, cube_pos, free[i], lead[i], state.head[i])
+            cube_pos = cube_pos + jnp.where(moved[i] & ok, disp, 0)
+        return cube_pos
 
     # skipped when nobody moved
-    cube_pos = jax.lax.cond(
-        moved.any(),
-        lambda c: jax.lax.fori_loop(0, st.n_robots, body, c),
-        lambda c: c,
-        state.cube_pos,
-    )
+    cube_pos = jax.lax.cond(moved.any(), pushes, lambda c: c, state.cube_pos)
     return state.replace(cube_pos=cube_pos)
 
 

@@ -299,16 +299,17 @@ def _run_until_decision(st: EnvStatic, params: EnvParams, state: State):
     """lax.while_loop of primitive steps until some macro-action ended or no cube is left.
 
     Only the fields that primitive steps change travel in the loop carry (the stored paths and
-    the memories are loop constants). Returns (state, ended bool[N], team reward f32[],
-    discounted team reward f32[], duration i32[], cubes delivered i32[])."""
+    the memories are loop constants). Under ``vmap`` the loop compacts the batch as envs finish
+    (``_compacting_while``). Returns (state, ended bool[N], team reward f32[], discounted team
+    reward f32[], duration i32[], cubes delivered i32[])."""
     cap = int(math.ceil(C.MACRO_STEP_CAP / st.sim_per_primitive)) + 8
 
-    def cond(c):
+    def cond(c, params, state):
         s, ended, _, _, _, dur, _ = c
         left = jnp.any(s["cube_status"] != C.CUBE_DONE)
         return ~ended.any() & left & (dur < cap)
 
-    def body(c):
+    def body(c, params, state):
         s, _, tr, trd, g, dur, dl = c
         full, ended, r, d = E.primitive_step(st, params, state.replace(**s))
         s = {k: getattr(full, k) for k in _LOOP_FIELDS}
@@ -325,8 +326,86 @@ def _run_until_decision(st: EnvStatic, params: EnvParams, state: State):
         jnp.int32(0),
         jnp.int32(0),
     )
-    s, ended, tr, trd, _, dur, dl = jax.lax.while_loop(cond, body, init)
+    s, ended, tr, trd, _, dur, dl = _compacting_while(cond, body, init, params, state)
     return state.replace(**s), ended, tr, trd, dur, dl
+
+
+COMPACT_FACTOR = 8  # under vmap, the primitive loop shrinks its batch 8x at a time
+
+
+def _compacting_while(cond, body, init, params, consts):
+    """``lax.while_loop(lambda c: cond(c, params, consts), lambda c: body(c, params, consts),
+    init)``, per env exactly.
+
+    Batching rule (``jax.custom_batching.custom_vmap``): a plain ``vmap`` of a while_loop runs
+    the body on the whole batch of B envs until the LAST env is done (macro-transitions are
+    short on average and long in the tail, so most of that work is masked out). Instead, the
+    batch runs while more than B/8 envs are still going; then those (at most B/8) are gathered
+    into a batch of B/8 envs that runs while more than B/64 are going, and so on down to 8;
+    the last level runs until every env is done. An env's carry changes only while its own
+    ``cond`` holds, so each env's result is the per-env loop's."""
+
+    def one(init, params, consts):
+        return jax.lax.while_loop(
+            lambda c: cond(c, params, consts), lambda c: body(c, params, consts), init
+        )
+
+    f = jax.custom_batching.custom_vmap(one)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, init, params, consts):
+        args = (init, params, consts)
+        if any(jax.tree.leaves(in_batched[1])):  # per-env tables: a plain vmap
+            bc = [_bcast(a, b, axis_size) for a, b in zip(args, in_batched, strict=True)]
+            out = jax.vmap(one)(*bc)
+            return out, jax.tree.map(lambda _: True, out)
+        init = _bcast(init, in_batched[0], axis_size)
+        consts = _bcast(consts, in_batched[2], axis_size)
+        v_cond = jax.vmap(cond, in_axes=(0, None, 0))
+        v_body = jax.vmap(body, in_axes=(0, None, 0))
+
+        def phase(carry, cst, valid, stop):
+            """Step the running envs of the batch until at most ``stop`` of them run."""
+
+            def running(c):
+                return valid & v_cond(c, params, cst)
+
+            def step(c):
+                go = running(c)
+                new = v_body(c, params, cst)
+                return jax.tree.map(
+                    lambda a, b: jnp.where(go.reshape(go.shape + (1,) * (a.ndim - 1)), a, b),
+                    new,
+                    c,
+                )
+
+            return jax.lax.while_loop(lambda c: running(c).sum() > stop, step, carry)
+
+        sizes = [axis_size]
+        while sizes[-1] // COMPACT_FACTOR >= COMPACT_FACTOR:
+            sizes.append(sizes[-1] // COMPACT_FACTOR)
+        carry = init
+        for level, size in enumerate(sizes):
+            stop = sizes[level + 1] if level + 1 < len(sizes) else 0
+            if level == 0:
+                carry = phase(carry, consts, jnp.ones((axis_size,), bool), stop)
+                continue
+            go = v_cond(carry, params, consts)
+            idx = jnp.nonzero(go, size=size, fill_value=axis_size)[0]
+            safe = jnp.minimum(idx, axis_size - 1)
+            take = lambda t: jax.tree.map(lambda x: x[safe], t)  # noqa: E731,B023
+            sub = phase(take(carry), take(consts), idx < axis_size, stop)
+            carry = jax.tree.map(lambda a, r: a.at[idx].set(r, mode="drop"), carry, sub)  # noqa: B023
+        return carry, jax.tree.map(lambda _: True, carry)
+
+    return f(init, params, consts)
+
+
+def _bcast(tree, flags, axis_size):
+    """Broadcast the unbatched leaves of ``tree`` (per ``flags``) to a leading [axis_size]."""
+    return jax.tree.map(
+        lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))), tree, flags
+    )
 
 
 def _make_reset_where(env: GridWorld):

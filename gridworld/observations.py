@@ -131,11 +131,15 @@ def local_maps(st, params, state, robot_code, robot_value, self_dist, ramps) -> 
     inside = D.in_room(st, cells)[:, None, :]  # [N, 1, S*S]
     crop = jnp.take_along_axis(world, D.flat(st, cells)[:, None, :], axis=2)  # [N, C, S*S]
     crop = jnp.where(inside, crop, jnp.array(outside, jnp.float32)[:, None])
+    # Barriers: without them XLA:CPU fuses the gather into every consumer below (the two
+    # reductions and the output), running it three times (2.5x the time of the whole crop).
+    crop = jax.lax.optimization_barrier(crop)
     first, last = 2, len(chans) - 1
     dist = crop[:, first:last]
     top = jnp.max(dist, axis=2, keepdims=True)
-    dist = jnp.where(dist < 0, top, dist)
-    dist = DIST_SCALE * (dist - jnp.min(dist, axis=2, keepdims=True))
+    low = jnp.min(jnp.where(dist < 0, top, dist), axis=2, keepdims=True)
+    top, low = jax.lax.optimization_barrier((top, low))
+    dist = DIST_SCALE * (jnp.where(dist < 0, top, dist) - low)
     crop = jnp.concatenate([crop[:, :first], dist, crop[:, last:]], axis=1)
     return jnp.moveaxis(crop, 1, 2).reshape(n, s, s, len(chans))
 
@@ -163,9 +167,11 @@ def action_mask(st: EnvStatic) -> jax.Array:
 
 def observe(st: EnvStatic, params: EnvParams, state: State) -> Observation:
     """Observation of ``state`` (call after ``update_memory``)."""
-    robot_code, robot_value = robot_layers(st, state)
-    self_dist = _self_distance(st, params, state)
-    ramps = intention_ramps(st, state)
+    # computed once: without the barrier XLA:CPU fuses these gathers and scatters into each
+    # of their consumers in both maps
+    robot_code, robot_value, self_dist, ramps = jax.lax.optimization_barrier(
+        (*robot_layers(st, state), _self_distance(st, params, state), intention_ramps(st, state))
+    )
     args = (st, params, state, robot_code, robot_value, self_dist, ramps)
     return Observation(
         local=local_maps(*args),

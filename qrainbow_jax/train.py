@@ -466,18 +466,21 @@ def select(st: _Static, r: RunnerState, eps: jax.Array, key: jax.Array) -> jax.A
     """
     agents = r.learner.params["agents"]
     g = st.cfg.guide_frac
+
+    def explore(eps_random, key):
+        def act(k, held, mask, decide, current):
+            return acting.select_actions(
+                st.team, agents, held, mask, decide, current, eps_random, k, st.cfg.learner.noisy
+            )
+
+        keys = jax.random.split(key, st.cfg.n_envs)
+        return jax.vmap(act)(keys, r.held, r.obs.action_mask, r.obs.decide, r.actions)
+
+    if g == 0.0:  # plain ε-greedy: no guide is computed
+        return explore(eps, key)
     k_act, k_guide, k_coin = jax.random.split(key, 3)
     eps_random = eps * (1.0 - g) / jnp.maximum(1.0 - eps * g, 1e-6)  # random | not guided
-
-    def act(k, held, mask, decide, current):
-        return acting.select_actions(
-            st.team, agents, held, mask, decide, current, eps_random, k, noisy=st.cfg.learner.noisy
-        )
-
-    keys = jax.random.split(k_act, st.cfg.n_envs)
-    actions = jax.vmap(act)(keys, r.held, r.obs.action_mask, r.obs.decide, r.actions)
-    if g == 0.0:
-        return actions
+    actions = explore(eps_random, k_act)
     guided = jax.vmap(st.guide)(jax.random.split(k_guide, st.cfg.n_envs), r.obs, r.env_state)
     coin = jax.random.uniform(k_coin, actions.shape) < eps * g
     return jnp.where(coin & r.obs.decide, guided.astype(actions.dtype), actions)

@@ -61,23 +61,30 @@ def step_delta(st: EnvStatic, k: jax.Array, head: jax.Array) -> jax.Array:
     return k[..., None] * DELTAS[head]
 
 
-def _trace_impl(st: EnvStatic, rows, start, head, go):
-    """``_trace`` of R robots at once (rows i32[R, n], start i32[R, 2], head i32[R], go bool[R]).
+def _trace_impl(st: EnvStatic, rows, rows_end, start, head, go):
+    """``_trace`` of R robots at once (rows, rows_end i32[R, n], start i32[R, 2], head i32[R],
+    go bool[R]).
 
     One loop for all R robots, until every one has stopped: a robot that has stopped (or does
     not ``go``) keeps writing its last cell and cost into the next slot, which is what the
-    fill after the loop writes there anyway, so each robot's result is its own walk's."""
+    fill after the loop writes there anyway, so each robot's result is its own walk's. A robot
+    walks down ``rows`` until it reaches that field's 0 (its stop cell), then down
+    ``rows_end``; the slot where it switched is returned too (the last index if it never did)."""
     n_r, n_slots = rows.shape[0], st.path_slots
     path0 = jnp.zeros((n_r, n_slots, 2), jnp.int32).at[:, 0].set(start)
     cost0 = jnp.zeros((n_r, n_slots), jnp.int32)
 
     def body(carry):
-        k, cur, h, done, length, acc, path, cost = carry
+        k, cur, h, done, second, switch, length, acc, path, cost = carry
         nb = cur[:, None, :] + DELTAS[None]  # [R, 8, 2]
-        d_nb = jnp.where(
-            in_room(st, nb), jnp.take_along_axis(rows, flat(st, nb), axis=1), C.UNREACHABLE
-        )
-        d_cur = jnp.take_along_axis(rows, flat(st, cur)[:, None], axis=1)  # [R, 1]
+        idx = jnp.concatenate([flat(st, nb), flat(st, cur)[:, None]], axis=1)  # [R, 9]
+        d_stop = jnp.take_along_axis(rows, idx, axis=1)
+        at_stop = d_stop[:, 8] == 0
+        switch = jnp.where(~second & at_stop & ~done, k, switch)
+        second = second | at_stop
+        d = jnp.where(second[:, None], jnp.take_along_axis(rows_end, idx, axis=1), d_stop)
+        d_nb = jnp.where(in_room(st, nb), d[:, :8], C.UNREACHABLE)
+        d_cur = d[:, 8:]  # [R, 1]
         opt = (d_nb + STEP_COST == d_cur) & (d_cur < C.UNREACHABLE)
         best = jnp.argmin(jnp.where(opt, ANGLE_STEPS[h], 99), axis=1)
         ok = jnp.take_along_axis(opt, best[:, None], axis=1)[:, 0] & ~done
@@ -86,37 +93,42 @@ def _trace_impl(st: EnvStatic, rows, start, head, go):
         acc = acc + jnp.where(ok, STEP_COST[best], 0)
         path = jax.lax.dynamic_update_slice(path, cur[:, None, :], (0, k + 1, 0))
         cost = jax.lax.dynamic_update_slice(cost, acc[:, None], (0, k + 1))
-        return k + 1, cur, jnp.where(ok, best, h), done | ~ok, length + ok, acc, path, cost
+        done, h = done | ~ok, jnp.where(ok, best, h)
+        return k + 1, cur, h, done, second, switch, length + ok, acc, path, cost
 
     def cond(carry):
         return (carry[0] < n_slots - 1) & ~jnp.all(carry[3])
 
     zero = jnp.zeros((n_r,), jnp.int32)
-    init = (jnp.int32(0), start, head, ~go, zero, zero, path0, cost0)
-    _, _, _, _, length, _, path, cost = jax.lax.while_loop(cond, body, init)
+    no_switch = jnp.full((n_r,), -1, jnp.int32)
+    init = (jnp.int32(0), start, head, ~go, ~go, no_switch, zero, zero, path0, cost0)
+    _, _, _, _, _, switch, length, _, path, cost = jax.lax.while_loop(cond, body, init)
     # stops after the last cell: slots beyond repeat it (as a full-length walk would)
     beyond = jnp.arange(n_slots)[None, :] > length[:, None]
     last = jnp.take_along_axis(path, length[:, None, None], axis=1)  # [R, 1, 2]
     path = jnp.where(beyond[..., None], last, path)
     cost = jnp.where(beyond, jnp.take_along_axis(cost, length[:, None], axis=1), cost)
-    return path, cost, length
+    switch = jnp.where(switch < 0, length, switch)
+    return path, cost, length, switch
 
 
-def _trace(st: EnvStatic, rows, start, head, go):
-    """Walk down the distance fields ``rows`` (i32[R, n], each robot's target at 0) from
-    ``start`` i32[R, 2] with headings ``head`` i32[R], for the robots that ``go`` bool[R]
-    (the others' results are meaningless).
+def _trace(st: EnvStatic, rows, rows_end, start, head, go):
+    """Walk down the distance fields ``rows`` (i32[R, n], each robot's stop cell at 0) and
+    then ``rows_end`` (its target's nearest free cell at 0) from ``start`` i32[R, 2] with
+    headings ``head`` i32[R], for the robots that ``go`` bool[R] (the others' results are
+    meaningless).
 
     Among the neighbours that stay on a shortest path the one closest in angle to the current
     heading is taken, so open-space paths are straight-then-diagonal with a single turn.
-    Returns path i32[R, L, 2], cumulative cost i32[R, L], and the index of the last cell i32[R].
+    Returns path i32[R, L, 2], cumulative cost i32[R, L], the index of the last cell i32[R]
+    and the index of the stop cell i32[R] (the last cell if the walk never reached it).
 
     Batching rule (``jax.custom_batching.custom_vmap``): under ``vmap`` the batch axis is
     folded into R, so the robots of all envs share one loop (no per-env masking of the path
     buffers at every slot, and the slot index stays a scalar)."""
 
-    def many(rows, start, head, go):
-        return _trace_impl(st, rows, start, head, go)
+    def many(rows, rows_end, start, head, go):
+        return _trace_impl(st, rows, rows_end, start, head, go)
 
     f = jax.custom_batching.custom_vmap(many)
 
@@ -128,13 +140,60 @@ def _trace(st: EnvStatic, rows, start, head, go):
         ]
         r = args[0].shape[1]
         out = _trace(st, *[x.reshape((axis_size * r, *x.shape[2:])) for x in args])
-        return tuple(x.reshape((axis_size, r, *x.shape[1:])) for x in out), (True, True, True)
+        return tuple(x.reshape((axis_size, r, *x.shape[1:])) for x in out), (True,) * 4
 
-    return f(rows, start, head, go)
+    return f(rows, rows_end, start, head, go)
+
+
+STOP_MAX_ERROR = 1.0  # cells: a stop cell farther from the reference's stand-off point is not used
+
+
+def _stop_offsets(st: EnvStatic) -> tuple[np.ndarray, np.ndarray]:
+    """(i32[N, K, 2], bool[N, K]) stop cells relative to the target: the cells from which the
+    target lies on the pick-up cells along the heading that faces it (K = 8 headings x slots)."""
+    k = np.asarray(st.pick_k)  # [N, 8, S]
+    off = -k[..., None] * np.asarray(C.HEADING_DELTAS)[None, :, None, :]  # [N, 8, S, 2]
+    n = k.shape[0]
+    return off.reshape(n, -1, 2).astype(np.int32), (k >= 0).reshape(n, -1)
+
+
+def _stop_goal(st: EnvStatic, params: EnvParams, state: State, target: jax.Array, goal):
+    """(i32[N] flat stop cell, bool[N] found): where the macro-action ends (sim-spec §2.3.3).
+
+    The reference stops on the straight line from the robot to the target T at the metric
+    stand-off s = EE + half a cube: P = T - s (T - start) / |T - start|. The grid stops on the
+    cell closest to P among the cells from which T is on the pick-up cells of the heading that
+    faces it (so an end-effector action at T still reaches it; at 24/m: 1 or 2 cells straight,
+    1 diagonal), free in the C-space and reachable. A target within s of the start keeps the
+    robot where it is (no backing up). ``found`` is False when no such cell lies within
+    ``STOP_MAX_ERROR`` cells of P (next to walls, a target off the C-space): the caller then
+    stops at the first path cell within round(s) of T, as before."""
+    res = st.cells_per_metre
+    s_m = jnp.asarray(
+        [(C.END_EFFECTOR[t] + C.STANDOFF_EXTRA) * res for t in st.robot_types], jnp.float32
+    )
+    off, valid = _stop_offsets(st)
+    cls = jnp.asarray(st.cls)
+    v = state.variant
+    here = flat(st, state.pos)
+    d = (target - state.pos).astype(jnp.float32)
+    norm = jnp.sqrt(jnp.sum(d**2, axis=-1))
+    ideal = target - s_m[:, None] * d / jnp.maximum(norm, 1e-6)[:, None]  # P, [N, 2]
+    cand = target[:, None, :] + jnp.asarray(off)  # [N, K, 2]
+    cf = flat(st, cand)
+    ok = jnp.asarray(valid) & in_room(st, cand) & params.free[cls[:, None], v, cf]
+    ok = ok & (params.dist[cls[:, None], v, cf, here[:, None]] < C.UNREACHABLE)
+    err = jnp.sum((cand - ideal[:, None, :]) ** 2, axis=-1)
+    err = jnp.where(ok, err, jnp.inf)
+    best = jnp.argmin(err, axis=1)
+    found = jnp.min(err, axis=1) <= STOP_MAX_ERROR**2
+    stay = norm <= s_m
+    cell = jnp.take_along_axis(cf, best[:, None], axis=1)[:, 0]
+    return jnp.where(stay, here, jnp.where(found, cell, goal)), stay | found
 
 
 def _stop_index(st: EnvStatic, path: jax.Array, length: jax.Array, target: jax.Array):
-    """i32[N]: first path index within the stand-off distance of the target (else the end)."""
+    """i32[N]: first path index within round(stand-off) of the target (else the end)."""
     d2 = jnp.sum((path - target[:, None, :]) ** 2, axis=-1).astype(jnp.float32)
     idx = jnp.arange(st.path_slots)[None, :]
     near = (d2 <= jnp.asarray(st.standoff2)[:, None]) & (idx <= length[:, None])
@@ -171,9 +230,11 @@ def plan(
     target = jnp.clip(state.pos + offset, 0, jnp.array([st.rows - 1, st.cols - 1]))
     cls = jnp.asarray(st.cls)
     goal = params.nearest[cls, state.variant, flat(st, target)]
-    rows = params.dist[cls, state.variant, goal].astype(jnp.int32)  # [N, n]
-    path, cost, length = _trace(st, rows, state.pos, state.head, dec)
-    stop = _stop_index(st, path, length, target)
+    stop_goal, found = _stop_goal(st, params, state, target, goal)
+    rows = params.dist[cls, state.variant, stop_goal].astype(jnp.int32)  # [N, n]
+    rows_end = params.dist[cls, state.variant, goal].astype(jnp.int32)
+    path, cost, length, switch = _trace(st, rows, rows_end, state.pos, state.head, dec)
+    stop = jnp.where(found, switch, _stop_index(st, path, length, target))
     stop_cell = jnp.take_along_axis(path, stop[:, None, None], axis=1)[:, 0]
     last_head = heading_towards(state.pos, stop_cell, state.head)
     face = heading_towards(stop_cell, target, last_head)

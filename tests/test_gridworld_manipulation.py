@@ -177,6 +177,16 @@ def test_lift_from_a_diagonal_approach():
     assert int(state.carrying[0]) == 0 and int(state.cube_status[0]) == CARRIED
 
 
+def test_lift_from_the_off_axis_stop_cell():
+    # target 2 rows down, 7 columns right: the stop cell nearest the reference's stand-off
+    # point is (4, 7), two cells straight west of the cube, and the lift reaches it from there
+    env, params, step = world()
+    _, state = place(env, params, {0: (2, 2, 0)}, cubes=[(4, 9)])
+    state, _ = run(env, params, step, state, {0: ((4, 9), 1)}, until=0)
+    assert tuple(state.pos[0].tolist()) == (4, 7) and int(state.head[0]) == 0
+    assert int(state.carrying[0]) == 0 and int(state.cube_status[0]) == CARRIED
+
+
 def test_lift_from_every_heading():
     env, params, step = world()
     for h in range(8):

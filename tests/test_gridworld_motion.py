@@ -45,11 +45,24 @@ def test_open_space_path_is_straight_then_diagonal():
     env, params, step = world()
     _, state = place(env, params, {0: (2, 2, 0)})
     first, _ = run(env, params, step, state, {0: ((4, 9), 0)}, until=0, max_steps=1, finish=False)
-    assert _stored_path(first, 0) == [(2, c) for c in range(2, 8)] + [(3, 8), (4, 9)]
+    # to the stop cell (4, 7) straight then diagonal, then on to the target (intention path)
+    assert _stored_path(first, 0) == [(2, c) for c in range(2, 6)] + [
+        (3, 6),
+        (4, 7),
+        (4, 8),
+        (4, 9),
+    ]
+    assert int(first.path_stop[0]) == 5
     state, steps = run(env, params, step, state, {0: ((4, 9), 0)}, until=0)
-    assert tuple(state.pos[0].tolist()) == (3, 8)  # stand-off: first cell within 2 of target
+    # stand-off: the reference stops on the straight line 1.76 cells short of the target, at
+    # (3.52, 7.30); of the cells that face the target along a heading with it on the pick-up
+    # cells, (4, 7) is the closest (0.57 cells; the first path cell within 2, (3, 8), is 0.87)
+    assert tuple(state.pos[0].tolist()) == (4, 7)
+    assert int(state.head[0]) == 0  # final turn from south-east to face the target (east)
     np.testing.assert_allclose(
-        float(steps[-1][4]["macro_sim_steps"][0]), 5 * CELL + 13 + DIAG + SETTLE, rtol=1e-5
+        float(steps[-1][4]["macro_sim_steps"][0]),
+        3 * CELL + 13 + 2 * DIAG + 13 + SETTLE,
+        rtol=1e-5,
     )
 
 

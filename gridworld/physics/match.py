@@ -64,8 +64,11 @@ CAUSES = {
     "blocked": "physics stopped short of its planned end (a pushed cube pinned or sliding on "
     "a wall, a cube in the way): the grid pushes exact cells",
     "grid_stop": "end > 1 cell apart with physics at its planned stand-off point: the grid stops "
-    "at the first path cell within round(stand-off) = 2 cells of the target, on an "
-    "8-connected path, not on the straight line",
+    "on the cell nearest the stand-off point P on the straight line from its start among the "
+    "cells that face the target along one of 8 headings with it on the pick-up cells (up to "
+    "~0.8 cells from P in open space); larger gaps where the reference's last segment starts "
+    "at a waypoint around an obstacle (P differs), or where no such cell is free within 1 cell "
+    "of P and the grid falls back to the first path cell within round(stand-off) = 2 cells",
     "grid_obstacle": "the grid reports an obstacle collision that physics does not have: its "
     "one-cell body line enters a rasterised obstacle cell (walls, fillets and dividers drawn as "
     "whole cells)",
@@ -73,6 +76,10 @@ CAUSES = {
     "the reference's 4.4 cm ray from the stand-off point hits the cube at the target, the "
     "grid's pick-up cells lie along one of 8 headings from its stop cell and miss it (a "
     "diagonal approach pushes the cube instead)",
+    "grid_push": "same end within the tolerances, but a cube pushed with channel 0 is delivered "
+    "in one simulator only: the grid pushes a cube to the cell beyond its front cell, on a "
+    "diagonal 2 x 1.41 cells = 0.118 m ahead of the origin against 0.0735 m in physics, so a "
+    "cube pushed towards the receptacle's edge ends up to ~2 cm further on",
     "grid_turns": "duration outside the tolerance, grid slower: the grid charges every 45° "
     "heading change on its path (+3 settle each) and a final face-the-target turn; the "
     "reference turns once and corrects the last 15° while driving",
@@ -144,6 +151,9 @@ class MacroRecord:
             fired = ("lift", "throw", "rescue")
             if self.grid_effect == "none" and self.physics_effect in fired:
                 return "grid_pickup"
+            pushed = {self.grid_effect, self.physics_effect} == {"deliver", "none"}
+            if self.channel == 0 and pushed:
+                return "grid_push"
             if not self.within(tol) and self.grid_sim_steps > self.physics_sim_steps:
                 return "grid_turns"
         return "unexplained"

@@ -68,7 +68,9 @@ One iteration (all inside the compiled program)
 5. Once ``decisions >= learning_starts`` and the buffer can sample, the update credit grows by
    (decisions this iteration) / ``train_freq``; floor(credit) updates run (at most
    ``max_updates_per_iteration``) in a ``lax.while_loop``: sample with β, decode, learner
-   ``update`` (which also does the target update every ``target_period`` updates), then PER
+   ``update`` (which also does the target update every ``target_period`` updates; with
+   ``multistep="nstep"`` each sampled record comes with the same env's next n−1 records,
+   :func:`replay_windows`), then PER
    priorities ``(|δ| + eps)^per_alpha`` (alpha applied here so it can be traced; the buffer
    itself is built with alpha = 1, eps = 0).
 """
@@ -175,10 +177,17 @@ class TrainConfig:
         if self.eval_epsilon is not None:
             _number("eval_epsilon", self.eval_epsilon, 0.0, 1.0)
         rollout.Storage(self.storage_dtype, self.storage_scale)  # validates both
-        if self.learner.multistep != "none":
+        if self.learner.multistep == "nstep" and self.learner.bootstrap_on_truncation:
             raise ValueError(
-                "TrainConfig: learner.multistep='nstep' needs the trajectory replay layout, "
-                "which this trainer does not have yet; use multistep='none'"
+                "TrainConfig: learner.multistep='nstep' needs bootstrap_on_truncation=False "
+                "(the replay's windows are cut at terminal records, and only then is every "
+                "episode end terminal); got bootstrap_on_truncation=True"
+            )
+        if self.learner.effective_n_steps * self.n_envs > self.learner.replay.capacity:
+            raise ValueError(
+                f"TrainConfig: learner.n_steps * n_envs = "
+                f"{self.learner.effective_n_steps * self.n_envs} must be <= "
+                f"learner.replay.capacity={self.learner.replay.capacity}"
             )
         if self.learner.replay.batch_size > self.learner.replay.capacity:
             raise ValueError("TrainConfig: learner.replay.batch_size must be <= capacity")
@@ -427,6 +436,9 @@ def init_runner(
     obs, env_state = jax.vmap(st.env.reset, in_axes=(0, None))(jax.random.split(k_env, e), params)
     example = _example_record(st, obs)
     batch1 = jax.tree.map(lambda x: x[None], rollout.decode_record(example, st.cfg.storage))
+    if st.cfg.learner.multistep == "nstep":  # the learner's example batch is [B, n]
+        n = st.cfg.learner.effective_n_steps
+        batch1 = jax.tree.map(lambda x: jnp.repeat(x[:, None], n, axis=1), batch1)
     learner = init_learner(k_learner, st.cfg.learner, st.team, st.mixer, batch1)
     zi, zf = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
     return RunnerState(
@@ -498,11 +510,34 @@ def act_and_step(st: _Static, env_params: Any, r: RunnerState, eps: jax.Array, k
     return actions, step(keys, r.env_state, actions, env_params)
 
 
+def replay_windows(items: Any, write_index: jax.Array, indices: jax.Array, n: int, stride: int):
+    """The n-step windows of the sampled records (``multistep="nstep"``).
+
+    Every iteration adds one record per env, in env order, so the same env's next record sits
+    ``stride`` = n_envs slots later (modulo the capacity C). Args: items (leaves [C, ...]),
+    write_index i32[] (the next slot to write), indices i32[B]. Returns (items with leaves
+    [B, n, ...], valid bool[B, n]): slot k of a window is valid once that record has been
+    written. Episode ends inside a window are cut by its terminal records (every episode end is
+    terminal: ``TrainConfig`` requires ``bootstrap_on_truncation=False`` for n-step).
+    """
+    capacity = jax.tree.leaves(items)[0].shape[0]
+    k = stride * jnp.arange(n, dtype=jnp.int32)
+    slots = (indices[:, None] + k[None, :]) % capacity
+    age = (write_index - 1 - indices) % capacity  # 0 = the newest record
+    valid = age[:, None] >= k[None, :]
+    return jax.tree.map(lambda x: x[slots], items), valid
+
+
 def _update_once(st: _Static, hp: TrainHyperParams, beta, key, learner, buf):
     """Sample, decode, one learner update, PER priorities. Returns (learner, buf, metrics)."""
     k_sample, k_update = jax.random.split(key)
     sample = st.buffer.sample(buf, k_sample, beta)
-    batch = rollout.decode_record(sample.items, st.cfg.storage)
+    items = sample.items
+    n = st.cfg.learner.effective_n_steps
+    if st.cfg.learner.multistep == "nstep":
+        items, valid = replay_windows(buf.items, buf.write_index, sample.indices, n, st.cfg.n_envs)
+        items = items.replace(mask=valid)
+    batch = rollout.decode_record(items, st.cfg.storage)
     learner, metrics, td_abs = update(learner, batch, sample.weights, k_update, hp.learner)
     if st.per:
         eps = jnp.float32(st.cfg.learner.replay.eps)

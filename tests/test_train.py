@@ -194,8 +194,12 @@ def test_config_validation():
         T.TrainConfig(eps_end=2.0)
     with pytest.raises(ValueError, match="storage dtype"):
         T.TrainConfig(storage_dtype="int4")
-    with pytest.raises(ValueError, match="nstep"):
-        T.TrainConfig(learner=preset("qrainbow", multistep="nstep"))
+    with pytest.raises(ValueError, match="bootstrap_on_truncation"):
+        T.TrainConfig(learner=preset("qrainbow", multistep="nstep", bootstrap_on_truncation=True))
+    with pytest.raises(ValueError, match="n_steps \\* n_envs = 24 must be <= "):
+        T.TrainConfig(
+            learner=preset("qrainbow", multistep="nstep", replay__capacity=20, batch_size=8)
+        )
     with pytest.raises(ValueError, match="unknown TrainHyperParams"):
         T.TrainHyperParams.from_config(T.TrainConfig(), lrr=1.0)
     cfg = T.TrainConfig(total_decisions=1000)
@@ -230,6 +234,56 @@ def test_guided_exploration_takes_the_guides_actions():
     act, decide = runner.buffer.items.act[0, :n], runner.buffer.items.decide[0, :n]
     assert n > 0 and bool(decide.any())
     np.testing.assert_array_equal(np.asarray(act)[np.asarray(decide)], corner)
+
+
+def test_replay_windows_follow_one_env_and_stop_at_the_write_head():
+    """Records of E envs added one iteration at a time (wrapping a capacity-10 ring): the
+    window of a sampled record holds the same env's next records, valid only once written."""
+    n_envs, cap, n = 3, 10, 3
+    tags = -np.ones(cap, np.int64)
+    write = 0
+    for it in range(5):  # 15 records: the ring wraps, slots hold iterations 1.. (partly 2..)
+        for e in range(n_envs):
+            tags[write] = 100 * it + e
+            write = (write + 1) % cap
+    items = {"tag": jnp.asarray(tags)}
+    indices = jnp.arange(cap, dtype=jnp.int32)
+    win, valid = T.replay_windows(items, jnp.int32(write), indices, n, n_envs)
+    win, valid = np.asarray(win["tag"]), np.asarray(valid)
+    for i in range(cap):
+        it, e = divmod(int(tags[i]), 100)
+        for k in range(n):
+            assert valid[i, k] == (it + k <= 4), (i, k)
+            if valid[i, k]:
+                assert win[i, k] == 100 * (it + k) + e
+
+
+def nstep_trainer(n: int) -> T.Trainer:
+    cfg = tiny_cfg()
+    lc = dataclasses.replace(cfg.learner, multistep="nstep", n_steps=n)
+    cfg = dataclasses.replace(cfg, learner=lc)
+    team, mixer = T.build_networks(lc, ENV.robot_types, ENV.n_action_channels)
+    return T.make_trainer(cfg, ENV, ENV.default_params, team, mixer)
+
+
+def test_nstep_with_one_step_equals_the_one_step_trainer(single_runs):
+    """multistep='nstep' with n = 1 goes through the window gather, masks and the learner's
+    n-step return, and must give the one-step run's losses."""
+    _, metrics_one = single_runs[0]
+    tr = nstep_trainer(1)
+    keys, hps = T.make_runs(jax.random.key(7), [tr.default_hparams(lr=1e-3)], 1)
+    runner, m = tr.jit_run_chunk(tr.jit_init(keys, hps), 2 * CHUNK)
+    assert int(m.updates[0, -1]) > 0
+    np.testing.assert_array_equal(np.asarray(m.updates), np.asarray(metrics_one.updates))
+    np.testing.assert_allclose(np.asarray(m.loss), np.asarray(metrics_one.loss), rtol=1e-5)
+
+
+def test_nstep_trainer_updates_with_finite_losses():
+    tr = nstep_trainer(3)
+    keys, hps = T.make_runs(jax.random.key(2), [tr.default_hparams()], 1)
+    runner, m = tr.jit_run_chunk(tr.jit_init(keys, hps), 2 * CHUNK)
+    assert int(m.updates[0, -1]) > 0
+    assert np.isfinite(np.asarray(m.loss)).all() and not bool(runner.nonfinite[0])
 
 
 # ------------------------------------------------------------------ runner

@@ -410,15 +410,19 @@ def test_vmap_seeds_match_separate_runs(env3m):
 
 @pytest.mark.slow
 def test_qrainbow_beats_random_on_3m(env3m):
-    """After 40k env steps Qrainbow's greedy return on 3m clearly beats a random policy."""
+    """After 120k env steps Qrainbow's greedy policy on 3m clearly beats a random policy.
+
+    40k steps were not enough (test return 0.45 against random's 0.20, no wins); in a run of
+    this configuration tested every 20k steps, one of the two seeds started winning at 80k."""
     cfg = preset("qrainbow", task="smac", replay__batch_size=32, target_period=50)
     settings = sequence.LoopSettings(n_envs=8, capacity=2000, epsilon_anneal_steps=20_000)
     tr = sequence.build_trainer(cfg, env3m, settings)
     keys = jax.random.split(jax.random.key(11), 2)
     train = jax.jit(jax.vmap(partial(sequence.train_and_evaluate, tr, n_test=32), (0, None)))
     runner = jax.vmap(partial(sequence.init_runner, tr))(keys)
-    runner, m = train(runner, np.int32(40_000))
-    rand = jax.jit(lambda k: sequence.collect(tr, runner.params, k, 1.0, 64))(keys[0])
+    runner, m = train(runner, np.int32(120_000))
+    params0 = jax.tree.map(lambda x: x[0], runner.params)  # ε = 1 ignores them; shapes only
+    rand = jax.jit(lambda k: sequence.collect(tr, params0, k, 1.0, 64))(keys[0])
     random_return = float(jnp.mean(jnp.sum(rand.reward, -1)))
     assert float(np.mean(m["test_return"])) > random_return + 0.3, (m, random_return)
     assert float(np.mean(m["test_win_rate"])) > float(np.mean(rand.won)) + 0.2

@@ -97,13 +97,13 @@ def _compare(scenario, episodes, seed):
     return scripted, rand
 
 
-def _assert_beats(scripted, rand, min_fraction=0.7, time=True):
+def _assert_beats(scripted, rand, min_fraction=0.7, time=True, cube_margin=2, time_ratio=0.6):
     s_cubes, r_cubes = scripted.mean_std("cubes_delivered")[0], rand.mean_std("cubes_delivered")[0]
     s_time, r_time = scripted.mean_std("time_cost_s")[0], rand.mean_std("time_cost_s")[0]
     table = evaluate.markdown_table([scripted, rand])
-    assert s_cubes >= r_cubes + 2 and s_cubes >= min_fraction * scripted.n_cubes, table
+    assert s_cubes >= r_cubes + cube_margin and s_cubes >= min_fraction * scripted.n_cubes, table
     if time:
-        assert s_time < 0.6 * r_time, table
+        assert s_time < time_ratio * r_time, table
 
 
 @pytest.mark.slow
@@ -113,7 +113,11 @@ def test_scripted_beats_random_lifting():
 
 @pytest.mark.slow
 def test_scripted_beats_random_rescue():
-    _assert_beats(*_compare("4R-SmallEmpty", 3, 0))
+    # Random rescue robots rescue almost every cube (9.0 of 10 over these 3 episodes) because
+    # each rescue restarts the inactivity count and the stop cell keeps the target on the
+    # pick-up cells; the scripted team's advantage is time (11.3 s against 211 s), so the
+    # cube margin is 0 and the time bound is tighter than for the other teams.
+    _assert_beats(*_compare("4R-SmallEmpty", 3, 0), cube_margin=0, time_ratio=0.2)
 
 
 @pytest.mark.slow

@@ -533,8 +533,8 @@ def _update_once(st: _Static, hp: TrainHyperParams, beta, key, learner, buf):
     k_sample, k_update = jax.random.split(key)
     sample = st.buffer.sample(buf, k_sample, beta)
     items = sample.items
-    n = st.cfg.learner.effective_n_steps
     if st.cfg.learner.multistep == "nstep":
+        n = st.cfg.learner.effective_n_steps
         items, valid = replay_windows(buf.items, buf.write_index, sample.indices, n, st.cfg.n_envs)
         items = items.replace(mask=valid)
     batch = rollout.decode_record(items, st.cfg.storage)

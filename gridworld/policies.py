@@ -341,7 +341,7 @@ def _hooked_target(t: Truth, i: int, cube: jax.Array, allowed_dirs: jax.Array, d
         ready = ready | jnp.all(jnp.abs(off) == 1)
     # Move sideways onto a line, stopping exactly on it: line cell = cube - along * e.
     line_cell = cube[None] - along[:, None] * dirs4
-    click = line_cell + 2.0 * _unit(-perp)
+    click = line_cell + 2.0 * _unit(perp)  # 2 cells beyond it, on the far side (_stop_at)
     valid = allowed_dirs & (along >= 2) & _inside(t.free_cell, line_cell)
     valid = valid & _inside(t.free_cell, click) & _inside(t.free_cell, cube[None] - 2 * dirs4)
     cost = jnp.where(valid, jnp.abs(perp).sum(-1) + along, jnp.inf)

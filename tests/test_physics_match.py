@@ -14,7 +14,7 @@ import pytest
 from gridworld.layouts import LAYOUTS
 from gridworld.physics import match as M
 from gridworld.physics.env import PhysicsEnv
-from gridworld.physics.render_obs import GridView, snap_heading
+from gridworld.physics.render_obs import GridView, cell_centre, snap_heading
 from gridworld.physics.world import ROBOT_TYPES
 
 
@@ -52,6 +52,46 @@ def test_actions_decode_to_the_same_target_cell(lifting_small):
         target, channel = view.targets(np.array([a]))[0]
         expect, ch = M.decode(genv, np.array([4, 8]), 2, int(a))
         assert np.allclose(target, expect) and channel == min(ch, 1)
+
+
+def test_grid_view_keeps_the_last_macro_action_for_the_heuristic(lifting_small):
+    """An idle robot's State keeps its last macro-action as the grid world does: clicked cell
+    (``target``), planned stop (``path_stop``) and progress (``path_idx``). Regression: the
+    view reset them for idle robots, so the heuristic's escapes (blocked short of the stop,
+    repeating an action that did not move the robot) never fired in the physics env and the
+    closed-loop scripted team repeated failing actions until the decision cap."""
+    genv, st = lifting_small.genv, lifting_small.genv.static
+
+    def centre(rc):
+        return cell_centre(np.array(rc), st.rows, st.cols, st.cells_per_metre)
+
+    penv = PhysicsEnv("SmallEmpty", ("lifting",))
+    _, state = _placed(lifting_small, (6, 8), 0, [(2, 2)])
+    M.sync_physics(penv, genv, state)
+    view = GridView(genv, penv)
+    s = view.state()  # nothing done yet: as the grid's placed state
+    assert int(s.path_stop[0]) == 0 and np.array_equal(np.asarray(s.target[0]), [6, 8])
+    penv.step_targets({0: (centre((6, 10)), 0)})  # 2 cells ahead: inside the stand-off cell
+    s = view.state()
+    assert int(s.path_stop[0]) == 0 and np.array_equal(np.asarray(s.target[0]), [6, 10])
+    penv.step_targets({0: (centre((6, 16)), 0)})  # arrives: progress == stop
+    s = view.state()
+    assert penv.controllers[0].end_reason == "arrived"
+    assert int(s.path_stop[0]) > 0 and int(s.path_idx[0]) == int(s.path_stop[0])
+    assert np.array_equal(np.asarray(s.target[0]), [6, 16])
+
+    # Carrying a cube with its nose at the right wall, a turn towards the receptacle swings
+    # the cube into the wall: an obstacle collision at once, blocked short of the stop.
+    penv = PhysicsEnv("SmallEmpty", ("lifting",))
+    cubes = np.array([[0.0, 0.0]] + [[0.45, 0.22]] * (st.n_cubes - 1))
+    states = ["free"] + ["delivered"] * (st.n_cubes - 1)
+    pose = np.array([[0.432, 0.006, math.radians(-56)]])
+    penv.reset_to((0.0, 0.0), pose, cubes, cube_states=states, carrying=np.array([0]))
+    view = GridView(genv, penv)
+    penv.step_targets({0: (np.array([0.438, 0.188]), 1)})
+    assert penv.controllers[0].hit_obstacle and not penv.controllers[0].hit_robot
+    s = view.state()
+    assert int(s.path_idx[0]) < int(s.path_stop[0])  # the heuristic's "blocked" escape
 
 
 def test_snap_heading():
@@ -145,17 +185,11 @@ def test_episode_replay_delivers_the_same_cubes(layout):
     assert abs(record.physics_time_s - record.grid_time_s) <= M.TOL.time_rel * record.grid_time_s
 
 
-KNOWN_CLOSED_LOOP_GAP = (
-    "known mismatch (benchmarks/results/dynamics_match.md): closed loop, the scripted heuristic "
-    "sees the physics state snapped to cells and 45° headings and repeats actions that are "
-    "no-ops in physics (1.76-cell stand-off, cubes off their cell centres) until the "
-    "inactivity cutoff"
-)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(reason=KNOWN_CLOSED_LOOP_GAP, strict=False)
 def test_closed_loop_rescue_delivers_the_same_cubes():
+    # The per-episode tolerance, in the default run (about 9 s). Was a slow xfail ("repeats
+    # actions that are no-ops in physics until the inactivity cutoff"): GridView dropped idle
+    # robots' last macro-action, so the heuristic's escapes never fired
+    # (test_grid_view_keeps_the_last_macro_action_for_the_heuristic).
     record = M.episode("SmallEmpty", ("rescue",) * 4, seed=0, max_decisions=400, replay=False)
     assert record.grid_end == record.physics_end == "terminated"
     assert record.physics_cubes == record.grid_cubes

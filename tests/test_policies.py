@@ -87,6 +87,26 @@ def test_egocentric_action_clips_far_targets(env_lift):
     assert bool(clipped) and int(a) < s * s  # end-effector channel dropped on the way
 
 
+def test_hooked_robot_moves_onto_the_cubes_line_then_takes_it():
+    """Regression: the sideways move onto a row/column through the cube clicked two cells
+    short of the line (on the robot's side), so the robot did not move (stop 0) and only the
+    repeat escape's random move got it going. It must click two cells beyond the line cell
+    (``_stop_at``), stop on the line, then rescue the cube from there."""
+    env = gridworld.make_custom("SmallEmpty", ("rescue",))
+    params = env.default_params
+    obs, state = env.place(params, np.array([[10, 5]]), np.array([4]), np.array([[7, 1]]))
+    act = jax.jit(lambda k, o, s: policies.scripted_policy(k, o, s, env))
+    step = jax.jit(env.step)
+    obs, state, *_ = step(jax.random.key(0), state, act(jax.random.key(1), obs, state), params)
+    assert int(state.path_stop[0]) > 0  # it moved ...
+    pos = np.asarray(state.pos[0])
+    assert pos[0] == 7 or pos[1] == 1, pos  # ... onto the cube's row or column
+    obs, state, _, _, _, info = step(
+        jax.random.key(2), state, act(jax.random.key(3), obs, state), params
+    )
+    assert int(info["cubes_delivered"]) == 1
+
+
 def _compare(scenario, episodes, seed):
     env = gridworld.make(scenario)
     key = jax.random.key(seed)
@@ -115,7 +135,7 @@ def test_scripted_beats_random_lifting():
 def test_scripted_beats_random_rescue():
     # Random rescue robots rescue almost every cube (9.0 of 10 over these 3 episodes) because
     # each rescue restarts the inactivity count and the stop cell keeps the target on the
-    # pick-up cells; the scripted team's advantage is time (11.3 s against 211 s), so the
+    # pick-up cells; the scripted team's advantage is time (5.2 s against 211 s), so the
     # cube margin is 0 and the time bound is tighter than for the other teams.
     _assert_beats(*_compare("4R-SmallEmpty", 3, 0), cube_margin=0, time_ratio=0.2)
 

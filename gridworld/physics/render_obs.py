@@ -6,6 +6,12 @@ remaining waypoint polyline as the intention path, updates each robot's persiste
 the grid world's camera model, and calls ``gridworld.observations.observe``. ``GridView.targets``
 decodes flat actions exactly as the grid world does (pixel → cell offset by the snapped heading's
 crop table → that cell's centre in metres), so the physics robot is sent to the same point.
+
+An idle robot keeps its last macro-action in the State as the grid world keeps it: the path
+from its start cell to its planned stop cell (``path_stop`` cells), the clicked cell
+(``target``) and how far it got (``path_idx``: ``path_stop`` when it ended within 5 mm of its
+planned final pose, else the nearest path cell before the stop). The scripted heuristic reads
+these to escape an action that was blocked short of its stop or that did not move it.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from gridworld import constants as C
 from gridworld import layouts
 from gridworld import observations as O
 from gridworld.generator import place_state
+from gridworld.physics.effectors import ARRIVAL_TOLERANCE
 from gridworld.physics.env import PhysicsEnv
 from gridworld.types import Observation, State
 
@@ -98,21 +105,27 @@ class GridView:
         return cells.reshape(-1, 2), status
 
     def _paths(self, pos: np.ndarray) -> dict[str, np.ndarray]:
-        """Remaining waypoint polylines (robot → waypoints → target) as grid path slots."""
+        """Grid path slots: a moving robot's remaining waypoint polyline (robot → waypoints →
+        target); an idle robot's last macro-action (start → waypoints → planned stop) with
+        its progress, as the grid world leaves them when a macro-action ends."""
         n, ell, geo = self.st.n_robots, self.st.path_slots, self.penv.geometry
         path = np.repeat(pos[:, None, :], ell, axis=1).astype(np.int32)
         cost = np.zeros((n, ell), np.int32)
         length = np.zeros(n, np.int32)
+        idx = np.zeros(n, np.int32)
         target = pos.copy()
         for i, ctrl in enumerate(self.penv.controllers):
-            if ctrl.state == "idle" or ctrl.plan is None:
+            if ctrl.plan is None:
                 continue
-            pts = [pos[i]] + [
-                cell_of(p, geo, self.res) for p in ctrl.plan.positions[ctrl.waypoint_index : -1]
-            ]
-            pts.append(cell_of(ctrl.plan.target, geo, self.res))
-            target[i] = pts[-1]
-            cells = [tuple(pos[i])]
+            target[i] = cell_of(ctrl.plan.target, geo, self.res)
+            if ctrl.state == "idle":
+                pts = [cell_of(p, geo, self.res) for p in ctrl.plan.positions]
+            else:
+                pts = [pos[i]] + [
+                    cell_of(p, geo, self.res) for p in ctrl.plan.positions[ctrl.waypoint_index : -1]
+                ]
+                pts.append(target[i])
+            cells = [tuple(pts[0])]
             for a, b in zip(pts[:-1], pts[1:], strict=True):
                 cells += _line_cells(tuple(a), tuple(b))
             cells = cells[:ell]
@@ -122,7 +135,27 @@ class GridView:
             c = np.cumsum([0] + [C.COST_DIAGONAL if s == 2 else C.COST_STRAIGHT for s in steps])
             cost[i, : len(c)], cost[i, len(c) :] = c, c[-1]
             length[i] = len(cells) - 1
-        return {"path": path, "path_cost": cost, "path_len": length, "target": target}
+            if ctrl.state == "idle":
+                idx[i] = self._progress(i, np.array(cells), length[i])
+        return {
+            "path": path,
+            "path_cost": cost,
+            "path_len": length,
+            "path_idx": idx,
+            "target": target,
+        }
+
+    def _progress(self, i: int, cells: np.ndarray, stop: int) -> int:
+        """Path index an idle robot got to on its last macro-action: the stop when it ended
+        within 5 mm of its planned final pose without a collision (the grid's path_idx ==
+        path_stop), else the path cell nearest to it before the stop (blocked short of it)."""
+        ctrl, robot = self.penv.controllers[i], self.penv.world.robots[i]
+        gap = float(np.linalg.norm(robot.position - ctrl.plan.positions[-1]))
+        if ctrl.end_reason == "arrived" and gap < ARRIVAL_TOLERANCE:
+            return stop
+        here = np.array(cell_of(robot.position, self.penv.geometry, self.res))
+        nearest = int(np.argmin(np.abs(cells[: stop + 1] - here).max(axis=1)))
+        return max(min(nearest, stop - 1), 0)
 
     def state(self) -> State:
         """The grid world's State of the current physics state (memory included)."""
@@ -138,6 +171,7 @@ class GridView:
             path=jnp.asarray(paths["path"]),
             path_cost=jnp.asarray(paths["path_cost"]),
             path_len=jnp.asarray(paths["path_len"]),
+            path_idx=jnp.asarray(paths["path_idx"]),
             path_stop=jnp.asarray(paths["path_len"]),
             target=jnp.asarray(paths["target"].astype(np.int32)),
             active=jnp.asarray(active),

@@ -33,7 +33,6 @@ from qrainbow_jax.networks import QMapNet
 
 OVERHEAD_CHANNEL = 0
 RECEPTACLE_CHANNEL = 2
-CUBE_CODE = C.CUBE
 
 
 def collect_maps(env, key: jax.Array, episodes: int, steps: int) -> np.ndarray:
@@ -69,12 +68,12 @@ def progress_targets(maps: np.ndarray, key: jax.Array) -> tuple[np.ndarray, np.n
     return actions, dist[np.arange(n), row, col] - dist[:, centre, centre]
 
 
-def pick_targets(maps: np.ndarray, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
+def pick_targets(maps: np.ndarray, key: jax.Array) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Channel-1 actions, half of them on a visible free-cube pixel, with target 1 there and 0
-    elsewhere: the pixel-precise affordance a lifting robot must find (maps without a visible
-    cube are dropped)."""
+    elsewhere: the pixel-precise affordance a lifting robot must find. Returns (actions,
+    targets) for the maps with a visible cube and bool[len(maps)] saying which those are."""
     size = maps.shape[1]
-    cube = np.isclose(maps[..., OVERHEAD_CHANNEL], CUBE_CODE / 8.0).reshape(len(maps), -1)
+    cube = np.isclose(maps[..., OVERHEAD_CHANNEL], C.CUBE / 8.0).reshape(len(maps), -1)
     maps_kept = cube.any(axis=1)
     cube = cube[maps_kept]
     rng = np.random.default_rng(int(jax.random.randint(key, (), 0, 2**30)))

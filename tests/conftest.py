@@ -1,9 +1,20 @@
-"""Shared pytest set-up: jax's persistent compilation cache, so repeated runs skip recompiling."""
+"""Shared pytest set-up: faster XLA compiles and jax's persistent compilation cache.
+
+Most of a cold test run is XLA:CPU compiling small programs that then run for milliseconds, so
+the tests compile with LLVM's optimisation level 0 (about 2.4x faster compiles for a training
+loop here; the programs' results are checked by the tests, not their speed). Set XLA_FLAGS
+with your own ``--xla_backend_optimization_level`` to override; benchmarks and training are not
+affected (they do not load this file).
+"""
 
 import os
 from pathlib import Path
 
-import jax
+_FLAGS = os.environ.get("XLA_FLAGS", "")
+if "--xla_backend_optimization_level" not in _FLAGS:
+    os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0".strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS: the flags are read when the backend starts)
 
 _CACHE = Path(
     os.environ.get("JAX_COMPILATION_CACHE_DIR", Path(__file__).parents[1] / ".cache" / "jax")

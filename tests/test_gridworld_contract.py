@@ -58,6 +58,7 @@ def _spec(tree):
     return jax.tree.map(lambda x: (x.shape, x.dtype), tree)
 
 
+@pytest.mark.slow  # ~28 s: builds the tables of all 16 scenarios (default run: 4L-SmallEmpty)
 def test_all_scenarios_build_with_static_shapes():
     for name in gridworld.SCENARIOS:
         env = gridworld.make(name)
@@ -135,6 +136,7 @@ def test_same_key_same_episode_and_random_rollout_ends():
     assert not np.array_equal(np.asarray(c[1][1].pos), np.asarray(a[1][1].pos))
 
 
+@pytest.mark.slow  # ~38 s cold: its own env compile; step_batch is not used by the trainer
 def test_batched_step_optimistic_reset():
     """env.step_batch: one reset candidate for 3 envs; ended envs restart (every robot decides,
     counters at 0), the others keep their observation as final_observation."""

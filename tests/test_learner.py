@@ -450,6 +450,7 @@ def test_iql_per_agent_rewards_and_loss():
     assert target_of(own, b) == pytest.approx((1.0 + 2.0) / 2 + 0.5 * (1.0 + 4.0) / 2)
 
 
+@pytest.mark.slow  # ~14 s cold; quantile mixing is an extension, not part of Qrainbow
 def test_distributional_qr():
     """θ_tot = c + Σ k_i θ_i; loss 0 when the target distribution equals the prediction."""
     k = 5
@@ -490,6 +491,7 @@ def test_distributional_qr():
     assert td.shape == (8,) and bool(jnp.all(jnp.isfinite(td))) and float(m["loss"]) > 0
 
 
+@pytest.mark.slow  # ~9 s cold; noisy nets are an extension (acting with them: default run)
 def test_noisy_update_uses_keys_and_dueling_switch():
     cfg = preset("qrainbow", mixer__kind="vdn", noisy=True)
     b = random_batch(jax.random.key(0))

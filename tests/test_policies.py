@@ -27,7 +27,8 @@ def _batch_reset(env, n, seed):
         ("4L-SmallEmpty", policies.random_policy),
         ("4L-SmallEmpty", policies.scripted_policy),
         ("4P-SmallEmpty", policies.scripted_policy),
-        ("2L2T-LargeEmpty", policies.scripted_policy),
+        # mixed team with throwers: one more env compile (~25 s cold), so behind -m slow
+        pytest.param("2L2T-LargeEmpty", policies.scripted_policy, marks=pytest.mark.slow),
     ],
 )
 def test_actions_are_legal_under_jit_vmap(scenario, policy):

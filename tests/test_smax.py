@@ -308,6 +308,7 @@ def test_gru_recurrence_vjp_matches_autodiff():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # ~30 s cold; buckets are a speed option (the quick profile uses one)
 def test_time_buckets_change_nothing():
     """Unrolling only the prefix that holds the sampled episodes gives the same update."""
     one, two = _fake_trainer(), _fake_trainer()
@@ -364,6 +365,7 @@ def test_trainer_rejects_unsupported_config(env3m):
 # ------------------------------------------------------------------------------ the command
 
 
+@pytest.mark.slow  # ~80 s cold (three runs of the command); also `make smac-quick`
 def test_smac_curves_quick(tmp_path):
     from experiments import smac_curves
 

@@ -214,6 +214,7 @@ def test_storage_roundtrip_is_exact_on_grid_values():
     assert float(st.decode(st.encode(jnp.float32(0.3)))) == pytest.approx(0.3, abs=0.5 / 128)
 
 
+@pytest.mark.slow  # ~30 s cold: its own trainer compile for an optional exploration mode
 def test_guided_exploration_takes_the_guides_actions():
     """guide_frac=1 at ε=1: every deciding agent takes the guide's action; no guide: an error."""
     with pytest.raises(ValueError, match="guide_frac"):
@@ -266,6 +267,7 @@ def nstep_trainer(n: int) -> T.Trainer:
     return T.make_trainer(cfg, ENV, ENV.default_params, team, mixer)
 
 
+@pytest.mark.slow  # ~25 s cold: an n-step trainer compile (n-step targets: test_learner)
 def test_nstep_with_one_step_equals_the_one_step_trainer(single_runs):
     """multistep='nstep' with n = 1 goes through the window gather, masks and the learner's
     n-step return, and must give the one-step run's losses."""
@@ -278,6 +280,8 @@ def test_nstep_with_one_step_equals_the_one_step_trainer(single_runs):
     np.testing.assert_allclose(np.asarray(m.loss), np.asarray(metrics_one.loss), rtol=1e-5)
 
 
+@pytest.mark.slow  # ~20 s cold: another n-step trainer compile (n-step targets in the default
+# run: tests/test_learner.py::test_nstep_learner_golden_and_n1)
 def test_nstep_trainer_updates_with_finite_losses():
     tr = nstep_trainer(3)
     keys, hps = T.make_runs(jax.random.key(2), [tr.default_hparams()], 1)

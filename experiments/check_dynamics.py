@@ -2,7 +2,8 @@
 
     python -m experiments.check_dynamics            # every layout x robot type, 8 actions each,
                                                     # SmallEmpty episodes (4L, 4R): ~5 min here
-    python -m experiments.check_dynamics --full     # 20 actions each, every layout x team episode
+    python -m experiments.check_dynamics --full     # 20 actions each, every layout x team episode,
+                                                    # replayed and closed loop (~26 min here)
     python -m experiments.check_dynamics --quick    # SmallEmpty only
 
 Writes ``benchmarks/results/dynamics_match.json`` (every record with its mismatch cause, the
@@ -39,7 +40,10 @@ EPISODE_TEAMS = {
 MIXED_LAYOUTS = ("LargeEmpty",)  # mixed teams only here (each team/layout costs a compile)
 DEFAULT_ACTIONS, FULL_ACTIONS = 8, 20
 DEFAULT_EPISODES = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}
-CLOSED_LOOP = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}
+CLOSED_LOOP = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}  # --full: every episode pair
+# The reference has no episode cap: an episode ends when every cube is delivered or after 100
+# decisions per robot without a delivery (sim-spec §5). This cap only bounds a runaway run.
+EPISODE_DECISION_CAP = 3000
 
 
 KNOWN_MISMATCHES = [
@@ -59,7 +63,21 @@ KNOWN_MISMATCHES = [
     "m long footprints touch at origin distances up to ~0.10 m), origins closer than 0.07 m in "
     "the grid, so physics counts more; a collided action ends early and the open-loop replay "
     "falls out of step with the grid (cubes are no longer where the recorded actions go). "
-    "Closed loop, the scripted heuristic acts on the physics state seen through GridView.",
+    "Closed loop, the scripted heuristic acts on the physics state seen through GridView: "
+    "lifting, rescue and the mixed teams deliver every cube in both simulators "
+    "(tests/test_physics_match.py, slow), while pushing and throwing teams do not:",
+    "",
+    "* **pushing**: the grid pushes a cube only when two cells behind it are free and moves "
+    "it by whole cells along 8 headings, so cubes within about three cells of a wall move "
+    "only along it, while physics pushes them at any angle; physics in turn stops robots whose "
+    "pushed cube is pinned or slides on a wall (the 'blocked' cause above). Which one delivers "
+    "more depends on the layout (table above; `--full` runs every layout).",
+    "* **throwing**: a physics thrower driving straight at a cube on a wall cell meets it with "
+    "its hook box about 9 mm before its planned stop, short of the 5 mm arrival tolerance, so "
+    "it never throws it; the grid takes it. The heuristic also throws some wall cubes away "
+    "from the receptacle (its direction home is read from the cells the robot can stand on); "
+    "in the grid such cubes are thrown again, in physics they stay on the wall and the "
+    "inactivity rule ends the episode.",
 ]
 
 
@@ -149,7 +167,8 @@ def run_macros(layouts, robot_types, seeds, n_actions) -> list[M.MacroRecord]:
 def run_episodes(
     layouts, teams, seeds, max_decisions, closed_loop=(), only=None
 ) -> list[M.EpisodeRecord]:
-    """Scripted episodes (open-loop replay; also closed loop for ``closed_loop`` pairs);
+    """Scripted episodes (open-loop replay; also closed loop for ``closed_loop`` pairs, or for
+    every pair when it is None);
     ``only`` restricts the (layout, team name) pairs."""
     out = []
     for layout in layouts:
@@ -163,7 +182,7 @@ def run_episodes(
                 jitted = M._Jitted(M.grid_env(layout, team))
                 for seed in seeds:
                     out.append(M.episode(layout, team, seed, max_decisions, jitted))
-                    if (layout, name) in closed_loop:
+                    if closed_loop is None or (layout, name) in closed_loop:
                         ep = M.episode(layout, team, seed, max_decisions, jitted, replay=False)
                         out.append(ep)
             except Exception as e:  # noqa: BLE001
@@ -234,7 +253,7 @@ def episode_table(records: list[M.EpisodeRecord]) -> list[str]:
     return lines
 
 
-def markdown(macros, episodes, command: str, seconds: float) -> str:
+def markdown(macros, episodes, command: str, seconds: float, max_decisions: int) -> str:
     tol = M.TOL
     head = [
         "# Dynamics match: grid world (24 cells/m) vs pymunk reference",
@@ -261,7 +280,10 @@ def markdown(macros, episodes, command: str, seconds: float) -> str:
     body += [
         "replay: the physics robots execute the grid episode's macro-actions (each robot its own "
         "sequence, in order) until one runs out; closed_loop: the heuristic acts on the physics "
-        "state through GridView.",
+        "state through GridView. Both simulators run an episode until every cube is delivered "
+        "(terminated) or the reference's inactivity rule ends it (truncated: 100 decisions per "
+        f"robot without a delivery); capped: still running at the safety cap of {max_decisions} "
+        "decisions.",
         "",
     ]
     failed = (
@@ -282,28 +304,38 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--actions", type=int, default=None, help="macro-actions per sequence")
     parser.add_argument("--seeds", type=int, default=1, help="seeds per sequence / episode")
-    parser.add_argument("--max-decisions", type=int, default=None)
+    parser.add_argument(
+        "--max-decisions",
+        type=int,
+        default=EPISODE_DECISION_CAP,
+        help="safety cap on an episode's decisions (the reference has none: episodes end by "
+        "delivering every cube or by the inactivity rule)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    if args.max_decisions < 1:
+        parser.error(f"--max-decisions={args.max_decisions}: must be a positive integer")
     _cache()
     t0 = time.time()
     layouts = ("SmallEmpty",) if args.quick else LAYOUTS
     n_actions = args.actions or (FULL_ACTIONS if args.full else DEFAULT_ACTIONS)
-    max_decisions = args.max_decisions or (1200 if args.full else 400)
+    max_decisions = args.max_decisions
     seeds = list(range(args.seeds))
     print("macro-actions ...", flush=True)
     macros = run_macros(layouts, ROBOT_TYPES, seeds, n_actions)
     print("episodes ...", flush=True)
     only = None if args.full else DEFAULT_EPISODES
-    episodes = run_episodes(layouts, EPISODE_TEAMS, seeds, max_decisions, CLOSED_LOOP, only)
+    closed = None if args.full else CLOSED_LOOP  # None: every pair
+    episodes = run_episodes(layouts, EPISODE_TEAMS, seeds, max_decisions, closed, only)
     seconds = time.time() - t0
     given = sys.argv[1:] if argv is None else list(argv)
     command = " ".join(["python -m experiments.check_dynamics", *given])
-    md = markdown(macros, episodes, command, seconds)
+    md = markdown(macros, episodes, command, seconds, max_decisions)
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {
         "command": command,
         "seconds": seconds,
+        "max_decisions": max_decisions,
         "tolerances": M.as_dict(M.TOL),
         "causes": M.CAUSES,
         "macro_summary": summarise_macros(macros),

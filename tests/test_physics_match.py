@@ -2,8 +2,9 @@
 
 Tolerances (``gridworld.physics.match.TOL``, argued in benchmarks/results/dynamics_match.md):
 end positions within one cell (1/24 m), durations within 10% + 20 sim steps, the same end
-effector outcome. The default run checks a hand-written sequence in SmallEmpty; the full
-layout x robot-type matrix runs with ``-m slow``.
+effector outcome; per episode, the same cubes delivered. The default run checks a hand-written
+sequence in SmallEmpty and one closed-loop rescue episode; the full layout x robot-type matrix
+and the closed-loop episodes of the other teams run with ``-m slow``.
 """
 
 import math
@@ -193,3 +194,69 @@ def test_closed_loop_rescue_delivers_the_same_cubes():
     record = M.episode("SmallEmpty", ("rescue",) * 4, seed=0, max_decisions=400, replay=False)
     assert record.grid_end == record.physics_end == "terminated"
     assert record.physics_cubes == record.grid_cubes
+
+
+L4, P4, T4, R4 = (("lifting",) * 4, ("pushing",) * 4, ("throwing",) * 4, ("rescue",) * 4)
+L2P2, L2T2 = ("lifting",) * 2 + ("pushing",) * 2, ("lifting",) * 2 + ("throwing",) * 2
+# The reference has no episode cap (sim-spec §5): episodes end when every cube is delivered or
+# by the inactivity rule; this only bounds a runaway episode (experiments.check_dynamics).
+EPISODE_CAP = 3000
+
+# every pair that matches in `python -m experiments.check_dynamics --full` (4R-SmallEmpty is in
+# the default run above); the pushing and throwing teams are the strict xfails below
+CLOSED_LOOP_MATCHES = [
+    *[(layout, L4) for layout in LAYOUTS],
+    *[(layout, R4) for layout in LAYOUTS if layout != "SmallEmpty"],
+    ("LargeDoors", T4),
+    ("LargeEmpty", L2P2),
+    ("LargeEmpty", L2T2),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "layout,team", CLOSED_LOOP_MATCHES, ids=lambda v: M.team_name(v) if isinstance(v, tuple) else v
+)
+def test_closed_loop_episode_delivers_every_cube_in_both(layout, team):
+    """Per episode, the scripted heuristic acting on each simulator's own state (physics seen
+    through GridView) delivers every cube in both; time and collisions are reported, not held
+    (benchmarks/results/dynamics_match.md)."""
+    record = M.episode(layout, team, seed=0, max_decisions=EPISODE_CAP, replay=False)
+    assert record.grid_end == record.physics_end == "terminated"
+    assert record.physics_cubes == record.grid_cubes
+
+
+PUSH_GAP = (
+    "known mismatch: the grid pushes a cube only with two free cells behind it and whole "
+    "cells along 8 headings, so cubes near walls move differently (README, Known gaps)"
+)
+THROW_GAP = (
+    "known mismatch: a physics thrower driving straight at a cube on a wall cell meets it "
+    "with its hook box ~9 mm before its stop and never throws it (the grid takes it), and "
+    "the heuristic throws some wall cubes away from the receptacle (README, Known gaps)"
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "team",
+    [
+        pytest.param(P4, marks=pytest.mark.xfail(strict=True, reason=PUSH_GAP), id="4P"),
+        pytest.param(T4, marks=pytest.mark.xfail(strict=True, reason=THROW_GAP), id="4T"),
+    ],
+)
+def test_closed_loop_push_and_throw_teams_deliver_the_same_cubes(team):
+    """Strict xfails: they fail today (SmallEmpty seed 0: 4P grid 4 / physics 8, 4T grid 10 /
+    physics 8; every layout's 4P and all but LargeDoors' 4T differ too), and a fix of either
+    cause turns them into errors until they are moved above."""
+    record = M.episode("SmallEmpty", team, seed=0, max_decisions=EPISODE_CAP, replay=False)
+    assert record.physics_cubes == record.grid_cubes
+
+
+def test_report_rejects_a_bad_decision_cap(capsys):
+    from experiments import check_dynamics
+
+    with pytest.raises(SystemExit) as err:
+        check_dynamics.main(["--quick", "--max-decisions", "0"])
+    assert err.value.code == 2
+    assert "--max-decisions=0: must be a positive integer" in capsys.readouterr().err

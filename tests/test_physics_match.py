@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from experiments import check_dynamics
 from gridworld.layouts import LAYOUTS
 from gridworld.physics import match as M
 from gridworld.physics.env import PhysicsEnv
@@ -198,9 +199,9 @@ def test_closed_loop_rescue_delivers_the_same_cubes():
 
 L4, P4, T4, R4 = (("lifting",) * 4, ("pushing",) * 4, ("throwing",) * 4, ("rescue",) * 4)
 L2P2, L2T2 = ("lifting",) * 2 + ("pushing",) * 2, ("lifting",) * 2 + ("throwing",) * 2
-# The reference has no episode cap (sim-spec §5): episodes end when every cube is delivered or
-# by the inactivity rule; this only bounds a runaway episode (experiments.check_dynamics).
-EPISODE_CAP = 3000
+EPISODE_CAP = (
+    check_dynamics.EPISODE_DECISION_CAP
+)  # the report's: episodes run to the reference's end
 
 # every pair that matches in `python -m experiments.check_dynamics --full` (4R-SmallEmpty is in
 # the default run above); the pushing and throwing teams are the strict xfails below
@@ -254,8 +255,6 @@ def test_closed_loop_push_and_throw_teams_deliver_the_same_cubes(team):
 
 
 def test_report_rejects_a_bad_decision_cap(capsys):
-    from experiments import check_dynamics
-
     with pytest.raises(SystemExit) as err:
         check_dynamics.main(["--quick", "--max-decisions", "0"])
     assert err.value.code == 2

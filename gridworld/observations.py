@@ -165,6 +165,17 @@ def action_mask(st: EnvStatic) -> jax.Array:
     return jnp.arange(2 * s2)[None, :] < (chans[:, None] * s2)
 
 
+def kept_actions(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
+    """i32[N] flat action c*S*S + pixel of each robot's current target cell and end-effector
+    channel in the robot's current egocentric frame (the nearest pixel when the target lies
+    outside the local map). A busy robot's macro-action, as if it were chosen now: what the
+    learner bootstraps from with ``LearnerConfig.busy_obs="current"``."""
+    s = st.map_size
+    rel = jnp.clip(state.target - state.pos, -s, s) + s
+    pix = params.inv_crop[state.head, rel[:, 0], rel[:, 1]]
+    return (state.channel * s * s + pix).astype(jnp.int32)
+
+
 def observe(st: EnvStatic, params: EnvParams, state: State) -> Observation:
     """Observation of ``state`` (call after ``update_memory``)."""
     # computed once: without the barrier XLA:CPU fuses these gathers and scatters into each
@@ -178,4 +189,5 @@ def observe(st: EnvStatic, params: EnvParams, state: State) -> Observation:
         state=global_map(*args),
         action_mask=action_mask(st),
         decide=state.decide,
+        kept_action=kept_actions(st, params, state),
     )

@@ -78,6 +78,8 @@ class Observation:
     state: jax.Array  # f32[H, W, C] global state map (no mist)
     action_mask: jax.Array  # bool[N, A] legal flat actions c*S*S + i*S + j
     decide: jax.Array  # bool[N] robots that must choose a new macro-action now
+    kept_action: jax.Array  # i32[N] each robot's current macro-action (target cell, channel)
+    #   re-expressed as a flat action of its local map now (nearest pixel if off the map)
 
 
 @dataclass(frozen=True, eq=False)

@@ -23,6 +23,7 @@ LOSSES = ("mse", "huber")
 OPTIMISERS = ("adam", "sgd")
 TARGET_UPDATES = ("hard", "soft")
 IS_NORMS = ("batch", "buffer")
+BUSY_OBS = ("held", "current")
 IQL_REWARDS = ("team", "agent")
 DUELING_MEAN = ("all", "available")
 
@@ -180,6 +181,11 @@ class LearnerConfig:
     noisy: bool = False
     async_macro: bool = True
     discount_mode: str = "duration"
+    # agents whose macro-action runs on through a record: "held" evaluates them on their
+    # observation and action index at their last decision (fixed through the macro-action);
+    # "current" on their observation now with the env's ``obs.kept_action`` (the same target
+    # re-expressed in the current frame), so their targets see the progress made
+    busy_obs: str = "held"
     bootstrap_on_truncation: bool = False
     iql_reward: str = "team"
     # loss and optimiser
@@ -208,6 +214,7 @@ class LearnerConfig:
         _choice(n, "distributional", self.distributional, DISTRIBUTIONAL)
         _range(n, "n_quantiles", self.n_quantiles, 1, integer=True)
         _choice(n, "discount_mode", self.discount_mode, DISCOUNT_MODES)
+        _choice(n, "busy_obs", self.busy_obs, BUSY_OBS)
         _choice(n, "iql_reward", self.iql_reward, IQL_REWARDS)
         _choice(n, "loss", self.loss, LOSSES)
         _range(n, "huber_delta", self.huber_delta, 0.0, lo_open=True)

@@ -333,7 +333,7 @@ def loss_fn(
         _means(q_next_target, cfg),
         boot.avail_next,
         done_next,
-        boot.act,
+        boot.act if boot.next_act is None else boot.next_act,
         cfg.double_q,
     )
     q_sel = _take(q_online, rec.act)  # [B, N(, K)]

@@ -100,6 +100,7 @@ def make_records(
     discount_mode: str,
     bootstrap_on_truncation: bool,
     agent_rewards: bool,
+    busy_obs: str = "held",
 ) -> MacTransition:
     """Mac-JERTs of one vmapped macro-step (every field has a leading E axis).
 
@@ -111,27 +112,39 @@ def make_records(
       discount_mode: "duration" (rc = team_reward_discounted) or "per_decision" (team_reward).
       bootstrap_on_truncation: if False every episode end is terminal.
       agent_rewards: also fill ``rc_agents`` with the per-agent rewards (IQL, own rewards).
+      busy_obs: "held" (``obs`` = held, ``act`` as run, ``next_obs`` held for undone agents)
+        or "current" (``obs`` = ``obs.local`` at t_j and ``next_obs`` = the local maps at
+        t_{j+1} for every agent; busy agents' ``act`` and every ``next_act`` are the env's
+        ``kept_action``, the running macro-action in that moment's frame).
 
     Returns:
       MacTransition [E]: ``done_next`` = next decide (all True at an episode end, from the
-      pre-reset ``final_observation``), ``next_obs`` held for undone agents.
+      pre-reset ``final_observation``).
     """
     fin = info["final_observation"]
     done_next = fin.decide
     rc = info["team_reward_discounted"] if discount_mode == "duration" else info["team_reward"]
     terminal = terminated | (truncated & (not bootstrap_on_truncation))
+    if busy_obs == "current":
+        obs_now = obs.local.astype(jnp.float32)
+        act = jnp.where(obs.decide, actions, obs.kept_action)
+        next_obs, next_act = fin.local.astype(jnp.float32), fin.kept_action.astype(jnp.int32)
+    else:
+        obs_now, act = held, actions
+        next_obs, next_act = update_held(held, fin.local, done_next), None
     return MacTransition(
-        obs=held,
+        obs=obs_now,
         state=obs.state,
-        act=actions.astype(jnp.int32),
+        act=act.astype(jnp.int32),
         decide=obs.decide,
         rc=rc.astype(jnp.float32),
         dur=info["duration"].astype(jnp.int32),
         terminal=terminal,
         done_next=done_next,
         avail_next=fin.action_mask,
-        next_obs=update_held(held, fin.local, done_next),
+        next_obs=next_obs,
         next_state=fin.state,
+        next_act=next_act,
         rc_agents=reward.astype(jnp.float32) if agent_rewards else None,
     )
 

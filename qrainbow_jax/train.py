@@ -409,6 +409,12 @@ def _example_record(st: _Static, obs: Any) -> MacTransition:
     o = jax.tree.map(lambda x: x[0], obs)
     n = o.decide.shape[0]
     agent = st.cfg.learner.mixer.kind == "none" and st.cfg.learner.iql_reward == "agent"
+    current = st.cfg.learner.busy_obs == "current"
+    if current and not hasattr(o, "kept_action"):
+        raise ValueError(
+            "LearnerConfig.busy_obs='current' needs an environment whose observation has "
+            f"kept_action; {type(o).__name__} has none (use busy_obs='held')"
+        )
     rec = MacTransition(
         obs=o.local,
         state=o.state,
@@ -421,6 +427,7 @@ def _example_record(st: _Static, obs: Any) -> MacTransition:
         avail_next=o.action_mask,
         next_obs=o.local,
         next_state=o.state,
+        next_act=jnp.zeros((n,), jnp.int32) if current else None,
         rc_agents=jnp.zeros((n,), jnp.float32) if agent else None,
     )
     return rollout.encode_record(rec, st.cfg.storage)
@@ -604,6 +611,7 @@ def iteration(st: _Static, env_params: Any, r: RunnerState, _=None):
         discount_mode=lc.discount_mode,
         bootstrap_on_truncation=lc.bootstrap_on_truncation,
         agent_rewards=lc.mixer.kind == "none" and lc.iql_reward == "agent",
+        busy_obs=lc.busy_obs,
     )
     buf = st.buffer.add(r.buffer, rollout.encode_record(recs, cfg.storage))
     ended = term | trunc

@@ -28,6 +28,8 @@ class MacTransition:
       next_obs: [N, *obs_shape] observations at t_{j+1} (held for undone agents).
       next_state: [*state_shape] s_{j+1}.
       mask: f32[] or bool[] 1 for a real record, 0 for padding (contributes nothing).
+      next_act: optional i32[N] the macro-action each agent still runs at t_{j+1}, in the frame
+        of ``next_obs`` (only read for undone agents); ``None`` means ``act``.
       rc_agents: optional f32[N] per-agent accumulated rewards (IQL with ``iql_reward="agent"``).
       agent_features: optional [N, U] mixer key features at t_j (SMAC: own-unit state slices);
         ``None`` means the agent network's stop-gradient features are used.
@@ -46,6 +48,7 @@ class MacTransition:
     next_obs: jax.Array
     next_state: jax.Array
     mask: jax.Array | None = None
+    next_act: jax.Array | None = None
     rc_agents: jax.Array | None = None
     agent_features: jax.Array | None = None
     next_agent_features: jax.Array | None = None

@@ -103,6 +103,10 @@ def _check_scenario(name, n_steps=6):
     assert obs1.state.shape == (2, *env.state_shape)
     assert obs1.action_mask.shape == (2, n, env.n_actions) and obs1.decide.dtype == jnp.bool_
     assert bool(obs0.decide.all())
+    kept = obs1.kept_action
+    assert kept.shape == (2, n) and kept.dtype == jnp.int32
+    # a legal action of the robot's own map (pushing robots have no end-effector channel)
+    assert bool(jnp.take_along_axis(obs1.action_mask, kept[..., None], axis=-1).all())
     assert reward.shape == (n_steps, 2, n) and term.shape == (n_steps, 2)
     assert info["duration"].dtype == jnp.int32 and bool((info["duration"] >= 1).all())
     assert set(info) | {"final_observation"} == INFO_KEYS

@@ -1,9 +1,10 @@
 """Observation geometry on the hand-drawn world: robot-up crop, codes k/8, mist and occlusion,
 intention ramp, and the action <-> cell mapping."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
-from gridworld_helpers import place, run, world
+from gridworld_helpers import act, place, run, world
 
 import gridworld
 
@@ -59,3 +60,24 @@ def test_cell_to_action_round_trip():
             i, j = divmod(a % (S * S), S)
             off = np.asarray(params.crop[h, i, j])
             assert np.abs(np.array(cell) - (np.array([9, 9]) + off)).max() <= 1
+
+
+def test_kept_action_follows_the_target_while_the_robot_moves():
+    """A busy robot's ``kept_action`` decodes, in its frame of now, to its clicked cell."""
+    env, params, step = world()
+    target = np.array([2, 14])
+    obs, state = place(env, params, {0: (9, 3, 0)})
+    orders = {0: (tuple(target), 1)}
+    poses = set()
+    for n in range(40):
+        actions = act(env, state, orders if n == 0 else {})
+        obs, state, *_ = step(jax.random.key(n), state, actions, params)
+        if bool(obs.decide[0]):
+            break
+        a = int(obs.kept_action[0])
+        assert a // (S * S) == 1  # the end-effector channel is kept
+        i, j = divmod(a % (S * S), S)
+        off = np.asarray(params.crop[int(state.head[0]), i, j])
+        assert np.abs(np.asarray(state.pos[0]) + off - target).max() <= 1
+        poses.add((*np.asarray(state.pos[0]).tolist(), int(state.head[0])))
+    assert len(poses) >= 5  # checked from several poses along the way, turns included

@@ -226,6 +226,18 @@ def test_undone_agent_keeps_action_in_target(double_q):
     assert target_of(sync, batch) == pytest.approx(0.5 * (1 + 4 + 7))
 
 
+def test_undone_agent_bootstraps_from_next_act_when_given():
+    """busy_obs="current": the running action is re-expressed at t_{j+1} (``next_act``); the
+    target takes it for undone agents only, and re-planning agents ignore it."""
+    table = _three_agent_table()
+    batch = record([0, 1, 2], [3, 4, 5], [2, 2, 0], 6, 3, done_next=[True, True, False])
+    ls = tabular(vdn_cfg(), table, batch)
+    moved = batch.replace(next_act=jnp.asarray([[0, 2, 1]], jnp.int32))
+    # agents 0 and 1 re-plan (1 and 0), agent 2 runs on with action 1 in its new frame: Q = 7
+    assert target_of(ls, moved) == pytest.approx(0.5 * (1 + 4 + 7))
+    assert target_of(ls, batch) == pytest.approx(0.5 * (1 + 4 - 3))  # None: act as run
+
+
 def test_off_by_one_of_undone_mask():
     """Test 10: agent 1 re-plans at t_j (decide_j = 1) but not at t_{j+1} (done_next_j = 0).
 

@@ -214,6 +214,19 @@ def test_storage_roundtrip_is_exact_on_grid_values():
     assert float(st.decode(st.encode(jnp.float32(0.3)))) == pytest.approx(0.3, abs=0.5 / 128)
 
 
+def test_current_busy_obs_needs_kept_actions():
+    """busy_obs="current" on an env whose observation has no kept_action: a clear error."""
+    cfg = tiny_cfg()
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, busy_obs="current"))
+    team, mixer = T.build_networks(cfg.learner, ENV.robot_types, ENV.n_action_channels)
+    tr = T.make_trainer(cfg, ENV, ENV.default_params, team, mixer)
+    keys, hps = T.make_runs(jax.random.key(0), [tr.default_hparams()], 1)
+    with pytest.raises(ValueError, match="kept_action"):
+        tr.jit_init(keys, hps)
+    with pytest.raises(ValueError, match="busy_obs"):
+        preset("qrainbow", busy_obs="now")
+
+
 @pytest.mark.slow  # ~30 s cold: its own trainer compile for an optional exploration mode
 def test_guided_exploration_takes_the_guides_actions():
     """guide_frac=1 at ε=1: every deciding agent takes the guide's action; no guide: an error."""
@@ -413,6 +426,30 @@ def test_make_records_flags(bootstrap):
     assert float(per.rc[0]) == 2.0
 
 
+@struct.dataclass
+class KeptObs(ToyObs):
+    kept_action: jax.Array  # i32[N]
+
+
+def test_make_records_current_frame():
+    """busy_obs="current": every agent's maps are those of now, busy agents' actions the env's
+    ``kept_action`` at t_j, and ``next_act`` its value at t_{j+1}."""
+    held, obs, actions, *rest, info = _fake_step(False, False, [False, True, False])
+    obs = KeptObs(**vars(obs), kept_action=jnp.asarray([[7, 8, 9]]))
+    fin = info["final_observation"]
+    fin = KeptObs(**vars(fin), kept_action=jnp.asarray([[4, 5, 6]]))
+    info = {**info, "final_observation": fin}
+    kw = dict(discount_mode="duration", bootstrap_on_truncation=False, agent_rewards=False)
+    rec = rollout.make_records(held, obs, actions, *rest, info, busy_obs="current", **kw)
+    np.testing.assert_array_equal(rec.act[0], [3, 8, 9])  # agent 0 decided at t_j
+    np.testing.assert_array_equal(rec.next_act[0], [4, 5, 6])
+    np.testing.assert_array_equal(rec.obs[0, :, 0, 0, 0], [0.0, 0.0, 0.0])  # not held (0.5)
+    np.testing.assert_array_equal(rec.next_obs[0, :, 0, 0, 0], [1.0, 1.0, 1.0])
+    old = rollout.make_records(held, obs, actions, *rest, info, **kw)
+    assert old.next_act is None
+    np.testing.assert_array_equal(old.act[0], [3, 1, 2])
+
+
 # ------------------------------------------------------------------ evaluation
 
 
@@ -429,18 +466,26 @@ def test_evaluate_shapes_and_ends(trainer, single_runs):
 # ------------------------------------------------------------------ the real grid world
 
 
-def test_gridworld_smoke():
+@pytest.mark.parametrize("busy_obs", ["held", "current"])
+def test_gridworld_smoke(busy_obs):
     """A few iterations of Qrainbow on 4L-SmallEmpty (8 cells/m to keep it fast)."""
     gridworld = pytest.importorskip("gridworld")
     env = gridworld.make("4L-SmallEmpty", cells_per_metre=8)
     cfg = tiny_cfg(n_envs=2, learning_starts=4, eval_episodes=2)
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, busy_obs=busy_obs))
     team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
     tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
     keys, hps = T.make_runs(jax.random.key(0), [tr.default_hparams()], 1)
     runner, m = tr.jit_run_chunk(tr.jit_init(keys, hps), 6)
     assert int(m.updates[0, -1]) > 0 and np.isfinite(np.asarray(m.loss)).all()
     assert not bool(runner.nonfinite[0])
-    assert runner.buffer.items.obs.shape[2:] == (4, 8, 8, env.n_obs_channels)
+    items = runner.buffer.items
+    assert items.obs.shape[2:] == (4, 8, 8, env.n_obs_channels)
+    if busy_obs == "current":  # an undone agent's next_act is its act in the env's next record
+        n = 6 * 2
+        nxt, act = np.asarray(items.next_act[0, : n - 2]), np.asarray(items.act[0, 2:n])
+        keep = ~np.asarray(items.done_next[0, : n - 2])
+        assert keep.any() and (nxt[keep] == act[keep]).all()
 
 
 @pytest.mark.slow

@@ -511,8 +511,8 @@ def cell_to_action(env: GridWorld, state: State, robot, cell_rc, channel) -> jax
     """Flat action c*S*S + i*S + j of robot ``robot`` whose pixel maps to world cell
     ``cell_rc`` (i32[..., 2]; the nearest pixel when the cell is outside the local map).
     Inverse of the egocentric action mapping; broadcasts over robot/cell/channel."""
-    s = env.map_size
     robot = jnp.asarray(robot)
-    rel = jnp.clip(jnp.asarray(cell_rc) - state.pos[robot], -s, s) + s
-    pix = jnp.asarray(env._inv_crop)[state.head[robot], rel[..., 0], rel[..., 1]]
-    return (jnp.asarray(channel) * s * s + pix).astype(jnp.int32)
+    inv_crop = jnp.asarray(env._inv_crop)
+    return O.flat_action(
+        env.map_size, inv_crop, state.pos[robot], state.head[robot], cell_rc, channel
+    )

@@ -165,15 +165,22 @@ def action_mask(st: EnvStatic) -> jax.Array:
     return jnp.arange(2 * s2)[None, :] < (chans[:, None] * s2)
 
 
+def flat_action(s: int, inv_crop: jax.Array, pos, head, cell, channel) -> jax.Array:
+    """i32[...] flat action ``channel*S*S + pixel`` whose pixel, for a robot at ``pos``
+    (i32[..., 2]) facing ``head``, is nearest to world ``cell`` (i32[..., 2]; the nearest edge
+    pixel when the cell lies outside the S x S local map). Broadcasts over leading axes."""
+    rel = jnp.clip(jnp.asarray(cell) - pos, -s, s) + s
+    pix = inv_crop[head, rel[..., 0], rel[..., 1]]
+    return (jnp.asarray(channel) * s * s + pix).astype(jnp.int32)
+
+
 def kept_actions(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
-    """i32[N] flat action c*S*S + pixel of each robot's current target cell and end-effector
-    channel in the robot's current egocentric frame (the nearest pixel when the target lies
-    outside the local map). A busy robot's macro-action, as if it were chosen now: what the
-    learner bootstraps from with ``LearnerConfig.busy_obs="current"``."""
-    s = st.map_size
-    rel = jnp.clip(state.target - state.pos, -s, s) + s
-    pix = params.inv_crop[state.head, rel[:, 0], rel[:, 1]]
-    return (state.channel * s * s + pix).astype(jnp.int32)
+    """i32[N] each robot's running macro-action (target cell, end-effector channel) as a flat
+    action of its current egocentric frame: a busy robot's action as if it were chosen now,
+    which the learner bootstraps from with ``LearnerConfig.busy_obs="current"``."""
+    return flat_action(
+        st.map_size, params.inv_crop, state.pos, state.head, state.target, state.channel
+    )
 
 
 def observe(st: EnvStatic, params: EnvParams, state: State) -> Observation:

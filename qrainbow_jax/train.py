@@ -63,8 +63,10 @@ One iteration (all inside the compiled program)
 4. Mac-JERT records (:func:`rollout.make_records`): terminal = terminated or (truncated and
    not bootstrap_on_truncation), done_next = next decide (all True at an episode end),
    rc = ``team_reward_discounted`` ("duration" mode; the env's ``gamma_primitive`` is set to
-   the run's γ so rc and the γ^dur bootstrap agree) or ``team_reward`` ("per_decision").
-   Maps are quantised (``storage_dtype``) and added to replay.
+   the run's γ so rc and the γ^dur bootstrap agree) or ``team_reward`` ("per_decision");
+   busy agents appear with their held observation and action (``learner.busy_obs="held"``)
+   or with their maps now and the env's ``kept_action`` ("current"). Maps are quantised
+   (``storage_dtype``) and added to replay.
 5. Once ``decisions >= learning_starts`` and the buffer can sample, the update credit grows by
    (decisions this iteration) / ``train_freq``; floor(credit) updates run (at most
    ``max_updates_per_iteration``) in a ``lax.while_loop``: sample with β, decode, learner

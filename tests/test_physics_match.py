@@ -199,9 +199,8 @@ def test_closed_loop_rescue_delivers_the_same_cubes():
 
 L4, P4, T4, R4 = (("lifting",) * 4, ("pushing",) * 4, ("throwing",) * 4, ("rescue",) * 4)
 L2P2, L2T2 = ("lifting",) * 2 + ("pushing",) * 2, ("lifting",) * 2 + ("throwing",) * 2
-EPISODE_CAP = (
-    check_dynamics.EPISODE_DECISION_CAP
-)  # the report's: episodes run to the reference's end
+# the report's cap: episodes run to the reference's end (every cube, or the inactivity rule)
+EPISODE_CAP = check_dynamics.EPISODE_DECISION_CAP
 
 # every pair that matches in `python -m experiments.check_dynamics --full` (4R-SmallEmpty is in
 # the default run above); the pushing and throwing teams are the strict xfails below

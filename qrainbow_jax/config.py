@@ -25,6 +25,7 @@ TARGET_UPDATES = ("hard", "soft")
 IS_NORMS = ("batch", "buffer")
 BUSY_OBS = ("held", "current")
 IQL_REWARDS = ("team", "agent")
+HEAD_INITS = ("sum", "plain")
 DUELING_MEAN = ("all", "available")
 
 
@@ -116,6 +117,10 @@ class MixerConfig:
     mask_dead: bool = False
     attend_reg_coef: float = 0.01
     qmix_embed_dim: int = 32
+    # Qatten's head weights w_h = |MLP(e)|: "sum" starts the last bias at N/H so that
+    # k_i = Σ_h w_h λ_hi ≈ 1 and Q_tot ≈ c(s) + Σ_i Q_i at init; "plain" (zero bias) leaves
+    # w_h at the scale of the state embedding (≈ 0.02 on the grid world's state maps)
+    head_init: str = "sum"
 
     def __post_init__(self) -> None:
         n = "MixerConfig"
@@ -127,6 +132,7 @@ class MixerConfig:
         for f in ("weighted_head", "state_bias", "nonlinear", "mask_dead"):
             _bool(n, f, getattr(self, f))
         _range(n, "attend_reg_coef", self.attend_reg_coef, 0.0)
+        _choice(n, "head_init", self.head_init, HEAD_INITS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,6 +273,7 @@ def _smac_base() -> dict[str, Any]:
     return {
         "network": NetworkConfig(agent="gru", hidden_dim=64),
         "replay": ReplayConfig(capacity=5000, batch_size=128, alpha=0.5),
+        "mixer.head_init": "plain",
         "async_macro": False,
         "discount_mode": "duration",
         "bootstrap_on_truncation": True,

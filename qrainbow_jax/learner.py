@@ -247,6 +247,7 @@ def build_mixer(
         n_heads=m.n_heads,
         weighted_head=m.weighted_head,
         state_bias=m.state_bias,
+        head_init=m.head_init,
     )
 
 

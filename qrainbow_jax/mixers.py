@@ -7,7 +7,8 @@ Public API
     used as is when ``state_embed_dim`` is None, else Dense+ReLU) or "map" (``StateEncoder`` CNN,
     ``state_embed_dim`` default 64); ``dims`` are the other ``Mixer`` fields below.
 ``Mixer(kind, n_agents, state_encoder=None, embed_dim=32, hypernet_dim=64, bias_dim=32,
-        n_heads=4, weighted_head=True, state_bias=True, stop_gradient_features=True)``
+        n_heads=4, weighted_head=True, state_bias=True, stop_gradient_features=True,
+        head_init="plain")``
     ``__call__(qs, state, agent_features=None, alive=None) -> (q_tot, aux)``
     * qs: f32[B, N] chosen per-agent values, or f32[B, N, K] per-agent quantiles (a batch axis
       is REQUIRED: ``qs.ndim`` 2 = expected values, 3 = quantiles).
@@ -30,6 +31,10 @@ Qatten (exact math, spec §2.2; ``nonlinear=False`` is the only mode, as IGM req
     e = e_s(s); query_h = W2_h ReLU(W1 e + b) (no bias on W2); key_{h,i} = W_k,h u_i (no bias);
     logit_{h,i} = <query_h, key_{h,i}>; λ_{h,i} = softmax_i(logit_{h,i}/√d);
     w_h = |MLP_{64}(e)| (or 1); c(s) = MLP_{32}(e) (or 0); Q_tot = c + Σ_h w_h Σ_i λ_{h,i} q_i.
+    ``head_init="sum"`` starts the last bias of the w_h MLP at N/H (instead of 0), so that
+    Σ_i k_i ≈ N and Q_tot ≈ c + Σ_i q_i at init, as in VDN. With the zero bias ("plain") w_h
+    starts at the scale of the state embedding: about 0.02 for the grid world's CNN-embedded
+    state maps, where the agents then barely enter Q_tot and c(s) fits the TD targets instead.
 QMIX (PyMARL2 nmix): w1 = |MLP_64(e) → N·32|, b1 = Dense_32(e), hidden = ELU(qᵀ w1 + b1),
     w2 = |MLP_64(e) → 32|, b2 = MLP_32(e) → 1, Q_tot = hidden·w2 + b2. Quantiles are rejected.
 """
@@ -53,10 +58,12 @@ def mix_linear(weights: jax.Array, bias: jax.Array, qs: jax.Array) -> jax.Array:
     return bias + jnp.einsum("bn,bn->b", weights, qs)
 
 
-def _mlp(x: jax.Array, hidden: int, out: int, name: str) -> jax.Array:
-    """Dense(hidden) → ReLU → Dense(out) (called inside a compact method)."""
+def _mlp(x: jax.Array, hidden: int, out: int, name: str, out_bias: float = 0.0) -> jax.Array:
+    """Dense(hidden) → ReLU → Dense(out), the last bias initialised to ``out_bias`` (called
+    inside a compact method)."""
     h = nn.relu(nn.Dense(hidden, name=f"{name}_0")(x))
-    return nn.Dense(out, name=f"{name}_1")(h)
+    init = nn.initializers.constant(out_bias)
+    return nn.Dense(out, bias_init=init, name=f"{name}_1")(h)
 
 
 _HEAD_INIT = nn.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,))
@@ -75,12 +82,15 @@ class Mixer(nn.Module):
     weighted_head: bool = True
     state_bias: bool = True
     stop_gradient_features: bool = True
+    head_init: str = "plain"
 
     @nn.compact
     def __call__(self, qs, state, agent_features=None, alive=None):
         """(qs [B, N(, K)], state [B, ...], features [B, N, U]) -> (q_tot, aux)."""
         if self.kind not in MIXER_KINDS:
             raise ValueError(f"mixer kind {self.kind!r} not in {MIXER_KINDS}")
+        if self.head_init not in ("sum", "plain"):
+            raise ValueError(f"mixer head_init {self.head_init!r} not in ('sum', 'plain')")
         if qs.ndim not in (2, 3) or qs.shape[1] != self.n_agents:
             raise ValueError(f"mixer qs must be [B, {self.n_agents}(, K)], got {qs.shape}")
         b = qs.shape[0]
@@ -137,7 +147,8 @@ class Mixer(nn.Module):
             scaled = jnp.where(alive[:, None, :], scaled, -1e9)
         lam = jax.nn.softmax(scaled, axis=-1)
         if self.weighted_head:
-            w_h = jnp.abs(_mlp(e, self.hypernet_dim, h, "head_w"))
+            start = self.n_agents / h if self.head_init == "sum" else 0.0
+            w_h = jnp.abs(_mlp(e, self.hypernet_dim, h, "head_w", start))
         else:
             w_h = jnp.ones((e.shape[0], h), jnp.float32)
         c = _mlp(e, self.bias_dim, 1, "state_bias")[:, 0] if self.state_bias else 0.0

@@ -21,7 +21,7 @@ def test_defaults_are_qrainbow_robot():
     assert cfg.async_macro and cfg.discount_mode == "duration"
     assert cfg.mixer.n_heads == 4 and cfg.mixer.embed_dim == 32 and cfg.mixer.hypernet_embed == 64
     assert cfg.mixer.weighted_head and cfg.mixer.state_bias and not cfg.mixer.nonlinear
-    assert cfg.mixer.attend_reg_coef == 0.01
+    assert cfg.mixer.attend_reg_coef == 0.01 and cfg.mixer.head_init == "sum"
     assert (cfg.replay.alpha, cfg.replay.beta0, cfg.replay.eps) == (0.5, 0.4, 1e-6)
     assert cfg.replay.batch_size == 32 and cfg.replay.capacity == 10_000
     assert (cfg.optimiser, cfg.lr, cfg.momentum, cfg.weight_decay) == ("sgd", 0.01, 0.9, 1e-4)
@@ -59,6 +59,7 @@ def test_frozen():
         (lambda: NetworkConfig(agent="cnn"), ["NetworkConfig.agent", "qmap"]),
         (lambda: ReplayConfig(capacity=8, batch_size=32), ["batch_size", "capacity"]),
         (lambda: MixerConfig(attend_reg_coef=-1.0), ["attend_reg_coef"]),
+        (lambda: MixerConfig(head_init="ones"), ["head_init", "'ones'", "'sum'", "'plain'"]),
     ],
 )
 def test_bad_values_name_field_value_and_range(make, words):
@@ -88,6 +89,7 @@ def test_presets():
     assert not smac.async_macro and smac.optimiser == "adam" and smac.lr == 1e-3
     assert smac.gamma == 0.99 and smac.grad_clip == 10.0 and smac.network.agent == "gru"
     assert smac.bootstrap_on_truncation and smac.replay.batch_size == 128
+    assert smac.mixer.head_init == "plain"
 
 
 def test_preset_errors_and_overrides():

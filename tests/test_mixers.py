@@ -126,6 +126,36 @@ def test_qatten_switches_weighted_head_and_state_bias():
     np.testing.assert_array_equal(aux["bias"], 0.0)
 
 
+def test_qatten_head_init_sum_starts_like_vdn():
+    """head_init="sum": the head-weight bias starts at N/H, so Σ_i k_i = N when the hypernet's
+    last kernel is zero, and the mean k_i is near 1 at a real init on map states (the "plain"
+    init gives small k_i there: the agents barely enter Q_tot)."""
+    for init, target in (("sum", N / 4), ("plain", 0.0)):
+        mixer, params, qs, state, feats = _setup("qatten", head_init=init)
+        np.testing.assert_allclose(params["params"]["head_w_1"]["bias"], target)
+        flat = jax.tree_util.tree_map_with_path(
+            lambda path, x: (
+                jnp.zeros_like(x) if "head_w_1" in str(path) and "kernel" in str(path) else x
+            ),
+            params,
+        )
+        _, aux = mixer.apply(flat, qs, state, feats)
+        np.testing.assert_allclose(aux["weights"].sum(-1), N * (init == "sum"), atol=1e-5)
+    maps = jax.random.uniform(jax.random.fold_in(KEY, 7), (B, 12, 24, 5))
+    k = {}
+    for init in ("sum", "plain"):
+        mixer = make_mixer("qatten", n_agents=N, state_kind="map", head_init=init)
+        params = mixer.init(
+            jax.random.fold_in(KEY, 8), _normal(0, (B, N)), maps, _normal(2, (B, N, U))
+        )
+        k[init] = float(
+            mixer.apply(params, _normal(0, (B, N)), maps, _normal(2, (B, N, U)))[1][
+                "weights"
+            ].mean()
+        )
+    assert abs(k["sum"] - 1.0) < 0.2 and k["plain"] < 0.5, k
+
+
 def test_qatten_matches_hand_written_reference():
     """Eq. 5 / spec §2.2 recomputed from the raw parameters with numpy."""
     mixer, params, qs, state, feats = _setup("qatten")

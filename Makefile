@@ -62,8 +62,8 @@ report: $(STAMP)
 	$(PY) -m benchmarks.report
 
 # The main job: Qrainbow on the default scenario, one seed, then a 20-episode evaluation beside
-# the random and scripted policies (3 min 12 s on a quiet 2-core machine with a cold compile
-# cache; README "Training").
+# the random and scripted policies (2 min 46 s to 4 min 1 s on a quiet 2-core machine with a warm
+# compile cache; README "Training").
 TRAIN_STEPS ?= 24000
 train: $(STAMP)
 	$(PY) -m experiments.train --scenario 4L-SmallEmpty --algo qrainbow --steps $(TRAIN_STEPS) \

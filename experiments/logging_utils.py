@@ -99,6 +99,26 @@ def summarise_chunk(
     return rows
 
 
+def progress_line(rows: Sequence[Sequence[Mapping[str, Any]]], steps: int) -> str:
+    """One line on a chunk's [K][S] rows: decisions so far and the training episodes' means.
+
+    Episode means are averaged over the runs whose episodes ended in the chunk (names as in
+    the rows: ``cubes``, ``collisions`` and ``return`` on the robot task, ``return`` and
+    ``win_rate`` without cubes); runs without an ended episode in the chunk are skipped.
+    """
+    flat = [r for row in rows for r in row]
+    parts = [f"{min(r['decisions'] for r in flat):,}/{steps:,} decisions per run"]
+    shown = []
+    keys = ("cubes", "collisions", "return") if "cubes" in flat[0] else ("return", "win_rate")
+    for key in keys:
+        vals = [r[key] for r in flat if r.get(key) is not None]
+        if vals:
+            shown.append(f"{key.replace('_', ' ')} {np.mean(vals):.2f}")
+    if shown:
+        parts.append("training episodes: " + ", ".join(shown))
+    return ", ".join(parts)
+
+
 class MetricsLog:
     """JSONL files under a run directory, with byte offsets for exact truncation on resume."""
 

@@ -24,6 +24,7 @@ from experiments import settings as st
 
 EXIT_NONFINITE = 3
 EXIT_INTERRUPTED = 130
+PLAIN_PROGRESS_EVERY_S = 30.0  # without a terminal: one progress line at most this often
 
 
 class TrainLoop:
@@ -41,6 +42,7 @@ class TrainLoop:
         self.bar = None
         self.last_eval: str = ""
         self.last_ckpt: Path | None = None
+        self._last_plain = -float("inf")
 
     def say(self, msg: str) -> None:
         if self.bar is not None:
@@ -119,6 +121,7 @@ class TrainLoop:
             before = int(totals["decisions"].min())
             rows = lu.summarise_chunk(metrics, totals, chunk, wall)
             self._write_rows(rows)
+            self.log.flush()  # rows past the last checkpoint are cut back on resume
             if cfg["eval_every"] and chunk % cfg["eval_every"] == 0:
                 self._evaluate(runner, chunk, totals)
             self._hook(chunk, "logged")
@@ -160,14 +163,23 @@ class TrainLoop:
             self.bar.set_postfix_str(self.last_eval)
 
     def _advance(self, n: int, rows) -> None:
-        if self.bar is None:
-            return
         rate = sum(r["chunk_decisions"] for row in rows for r in row) / max(
             rows[0][0]["wall_s"], 1e-9
         )
         post = f"{rate:,.0f} dec/s (all seeds)"
+        if self.bar is None:
+            self._plain_progress(rows, post)
+            return
         self.bar.set_postfix_str(f"{post} | {self.last_eval}" if self.last_eval else post)
         self.bar.update(max(0, min(n, self.bar.total - self.bar.n)))
+
+    def _plain_progress(self, rows, rate: str) -> None:
+        """Without a terminal (a log file, CI), a line at most every PLAIN_PROGRESS_EVERY_S."""
+        now = time.monotonic()
+        if not self.progress or now - self._last_plain < PLAIN_PROGRESS_EVERY_S:
+            return
+        self._last_plain = now
+        self.say(f"{lu.progress_line(rows, int(self.cfg['steps']))}, {rate}")
 
     def _write_rows(self, rows) -> None:
         for k, row in enumerate(rows):

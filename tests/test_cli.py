@@ -146,6 +146,18 @@ def test_run_writes_the_run_directory(fake_run):
     assert json.loads((root / "status.json").read_text())["state"] == "finished"
 
 
+def test_progress_lines_without_a_terminal(tmp_path, capsys, monkeypatch):
+    """Without a tty (a log file) the run still reports decisions and training episodes."""
+    from experiments import loop
+
+    monkeypatch.setattr(loop, "PLAIN_PROGRESS_EVERY_S", 0.0)  # a line per chunk
+    args = ["--out", str(tmp_path / "run"), "--steps", "60", "--chunk", "4", "--eval-every", "0"]
+    assert cli.main([*args, "--eval-episodes", "3"], backend=fake_trainer) == 0
+    lines = [x for x in capsys.readouterr().err.splitlines() if "decisions per run" in x]
+    assert len(lines) >= 2 and "training episodes: cubes 3.00" in lines[-1]
+    assert "/60 decisions per run" in lines[0] and "dec/s (all seeds)" in lines[0]
+
+
 def test_sweep_and_config_file(tmp_path):
     cfg = tmp_path / "cfg.toml"
     cfg.write_text(

@@ -29,7 +29,14 @@ from typing import Any
 from qrainbow_jax.config import parse_value
 
 FORMAT = 1
-ENV_KEYS = ("cells_per_metre", "gamma_primitive", "primitive_steps_per_cell", "n_cubes")
+ENV_KEYS = (
+    "cells_per_metre",
+    "gamma_primitive",
+    "primitive_steps_per_cell",
+    "n_cubes",
+    "robot_penalty",
+    "obstacle_penalty",
+)
 # Top-level options: name -> (default, help). The CLI and config files share these names.
 OPTIONS: dict[str, tuple[Any, str]] = {
     "scenario": (
@@ -228,6 +235,7 @@ def apply_overrides(
     env: dict[str, Any] = {}
     env_defaults = {"cells_per_metre": 24, "gamma_primitive": 0.95}
     env_defaults |= {"primitive_steps_per_cell": 1, "n_cubes": 1}
+    env_defaults |= {"robot_penalty": 1.0, "obstacle_penalty": 0.25}
     learner_set: dict[str, Any] = {}
     train_set: dict[str, Any] = {}
     for key, raw in overrides.items():

@@ -41,7 +41,8 @@ def build_parser(sweepable: Sequence[str] = ()) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Override keys: learner.<field> (e.g. learner.lr, learner.replay.capacity), "
         "train.<field> (e.g. train.n_envs), env.<name> (cells_per_metre, n_cubes, "
-        "gamma_primitive, primitive_steps_per_cell); a bare name if unambiguous. "
+        "gamma_primitive, primitive_steps_per_cell, robot_penalty, obstacle_penalty); a bare "
+        "name if unambiguous. "
         f"{sweep_names}Exit codes: 0 done, 2 bad option, 3 non-finite loss, 130 interrupted.",
     )
     from gridworld import SCENARIOS

@@ -176,7 +176,7 @@ def primitive_step(st: EnvStatic, params: EnvParams, state: State):
     state, ended, rew_ee, deliv_ee = finish_robots(st, params, pushed, hit_rob, hit_obs, blocked)
     state, rew_in, deliv_in = _deliver_free(st, params, state)
     rew = rew + rew_ee + rew_in
-    rew = rew - C.ROBOT_PENALTY * hit_rob - C.OBSTACLE_PENALTY * hit_obs
+    rew = rew - params.robot_penalty * hit_rob - params.obstacle_penalty * hit_obs
     state = state.replace(
         reward_acc=state.reward_acc + rew,
         active=state.active & ~ended,

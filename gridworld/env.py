@@ -82,7 +82,12 @@ def make_static(
 
 
 def build_params(
-    st: EnvStatic, radii: list[int], variants: list[T.VariantGrids], gamma_primitive: float
+    st: EnvStatic,
+    radii: list[int],
+    variants: list[T.VariantGrids],
+    gamma_primitive: float,
+    robot_penalty: float = C.ROBOT_PENALTY,
+    obstacle_penalty: float = C.OBSTACLE_PENALTY,
 ) -> EnvParams:
     """Host precomputation of every table (numpy/scipy), returned as jnp leaves."""
     h, w, res = st.rows, st.cols, st.cells_per_metre
@@ -125,6 +130,8 @@ def build_params(
         crop=jnp.asarray(crop),
         inv_crop=jnp.asarray(T.inverse_crop(crop)),
         gamma_primitive=jnp.float32(gamma_primitive),
+        robot_penalty=jnp.float32(robot_penalty),
+        obstacle_penalty=jnp.float32(obstacle_penalty),
     )
 
 
@@ -145,6 +152,8 @@ class GridWorld:
         gamma_primitive: float = 0.95,
         primitive_steps_per_cell: int = 1,
         name: str = "custom",
+        robot_penalty: float = C.ROBOT_PENALTY,
+        obstacle_penalty: float = C.OBSTACLE_PENALTY,
     ):
         shape = variants[0].obstacle.shape
         self.static, radii = make_static(
@@ -157,7 +166,9 @@ class GridWorld:
             primitive_steps_per_cell,
         )
         self.name = name
-        self.default_params = build_params(self.static, radii, variants, gamma_primitive)
+        self.default_params = build_params(
+            self.static, radii, variants, gamma_primitive, robot_penalty, obstacle_penalty
+        )
         self._inv_crop = np.asarray(self.default_params.inv_crop)
         self._observe_new_jit = jax.jit(self.observe_new)  # place(): one program, not eager ops
         self._reset_where = _make_reset_where(self)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 
 from gridworld import constants as C
@@ -24,7 +25,13 @@ SCENARIOS = (
 )  # fmt: skip
 TEAM_LETTERS = {"L": "lifting", "P": "pushing", "T": "throwing", "R": "rescue"}
 RESOLUTIONS = (24, 48, 96)
-OVERRIDES = ("gamma_primitive", "primitive_steps_per_cell", "n_cubes")
+OVERRIDES = (
+    "gamma_primitive",
+    "primitive_steps_per_cell",
+    "n_cubes",
+    "robot_penalty",
+    "obstacle_penalty",
+)
 
 
 def _check_overrides(cells_per_metre: int, overrides: dict) -> None:
@@ -44,6 +51,10 @@ def _check_overrides(cells_per_metre: int, overrides: dict) -> None:
     m = overrides.get("n_cubes", 1)
     if not isinstance(m, int) or m < 1:
         raise ValueError(f"n_cubes must be an int >= 1, got {m!r}")
+    for name in ("robot_penalty", "obstacle_penalty"):
+        v = overrides.get(name, 0.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < math.inf:
+            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
 
 
 def _check_team(team) -> tuple[str, ...]:
@@ -62,7 +73,8 @@ def make_custom(
     """Any layout (``layouts.LAYOUTS``) with any team of robot types (``ROBOT_TYPES``).
 
     Overrides: gamma_primitive (default 0.95), primitive_steps_per_cell (default 1),
-    n_cubes (default 10 small / 20 large)."""
+    n_cubes (default 10 small / 20 large), robot_penalty and obstacle_penalty (reward lost
+    per robot per collision; the reference's 1.0 and 0.25)."""
     if layout not in layouts.LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; allowed: {', '.join(layouts.LAYOUTS)}")
     team = _check_team(team)

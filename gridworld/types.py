@@ -31,6 +31,8 @@ class EnvParams:
     crop: jax.Array  # i32[8, S, S, 2] pixel -> (drow, dcol) per heading
     inv_crop: jax.Array  # i32[8, 2S+1, 2S+1] (drow, dcol) -> nearest pixel index
     gamma_primitive: jax.Array  # f32[] per-primitive-step discount of team_reward_discounted
+    robot_penalty: jax.Array  # f32[] reward lost per robot per robot collision (reference 1.0)
+    obstacle_penalty: jax.Array  # f32[] reward lost per robot per obstacle collision (0.25)
 
 
 @struct.dataclass

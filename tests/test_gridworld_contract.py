@@ -91,6 +91,11 @@ def test_bad_names_and_parameters_raise():
         gridworld.make("4L-SmallEmpty", colour="red")
     with pytest.raises(ValueError, match="cells_per_metre"):
         gridworld.make("4L-SmallEmpty", cells_per_metre=2.5)
+    with pytest.raises(ValueError, match=r"robot_penalty must be a finite number >= 0, got -1"):
+        gridworld.make("4L-SmallEmpty", robot_penalty=-1)
+    env = gridworld.make("4L-SmallEmpty", robot_penalty=0.25)
+    assert float(env.default_params.robot_penalty) == 0.25
+    assert float(env.default_params.obstacle_penalty) == 0.25  # the reference's default
 
 
 def _check_scenario(name, n_steps=6):

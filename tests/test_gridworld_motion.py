@@ -96,6 +96,17 @@ def test_head_on_collision_counts_twice():
     assert tuple(state.pos[0].tolist()) == (2, 6) and tuple(state.pos[3].tolist()) == (2, 8)
 
 
+def test_collision_penalties_are_parameters():
+    """The head-on collision above with another penalty in EnvParams: same count, new reward."""
+    env, params, step = world()
+    params = params.replace(robot_penalty=np.float32(0.25))
+    _, state = place(env, params, {0: (2, 2, 0), 3: (2, 12, 4)})
+    state, steps = run(env, params, step, state, {0: ((2, 20), 0), 3: ((2, 0), 0)}, until=0)
+    _, reward, _, _, info = steps[-1]
+    assert int(info["robot_collisions"]) == 2
+    assert float(reward[0]) == -0.25 and float(reward[3]) == -0.25
+
+
 def test_driving_into_a_standing_robot_counts_once():
     env, params, step = world()
     _, state = place(env, params, {0: (2, 2, 0), 3: (2, 9, 4)})

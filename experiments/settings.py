@@ -235,7 +235,9 @@ def apply_overrides(
     env: dict[str, Any] = {}
     env_defaults = {"cells_per_metre": 24, "gamma_primitive": 0.95}
     env_defaults |= {"primitive_steps_per_cell": 1, "n_cubes": 1}
-    env_defaults |= {"robot_penalty": 1.0, "obstacle_penalty": 0.25}
+    from gridworld import constants as gc
+
+    env_defaults |= {"robot_penalty": gc.ROBOT_PENALTY, "obstacle_penalty": gc.OBSTACLE_PENALTY}
     learner_set: dict[str, Any] = {}
     train_set: dict[str, Any] = {}
     for key, raw in overrides.items():

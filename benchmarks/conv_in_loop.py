@@ -3,7 +3,9 @@
 Run as ``python -m benchmarks.conv_in_loop``: times ``jax.grad`` of a Q-map loss (one Q value
 per map, as a TD loss picks) for 128 maps (32 samples × 4 robots, 24 × 24 × 5) through the
 QMapNet layer stack built from ``nn.Conv`` and from ``MatmulConv``, each jitted alone and inside
-a ``lax.fori_loop`` (where the trainer runs its updates). Prints ms per gradient.
+a ``lax.fori_loop`` (where the trainer runs its updates). Prints ms per gradient, then ms per
+forward pass inside a ``lax.scan`` (the target and next-state passes of an update take no
+gradient) for one seed and for a ``vmap`` over ``--seeds`` seeds' parameters (default 8).
 """
 
 from __future__ import annotations
@@ -63,12 +65,46 @@ def _time(conv: type) -> tuple[float, float]:
     return alone, (time.perf_counter() - start) / N_ITER
 
 
-def main() -> None:
+def _time_forward(conv: type, n_seeds: int) -> float:
+    """ms per forward of 128 maps per seed, ``n_seeds`` parameter sets vmapped (0: no vmap)."""
+    net = _Stack(conv)
+    x = jax.random.normal(jax.random.key(0), (max(n_seeds, 1), 128, 24, 24, 5))
+    keys = jax.random.split(jax.random.key(1), max(n_seeds, 1))
+    params = jax.vmap(lambda k: net.init(k, x[0]))(keys)
+    apply = jax.vmap(net.apply) if n_seeds else lambda p, o: net.apply(p, o)
+    if not n_seeds:
+        params, x = jax.tree.map(lambda a: a[0], params), x[0]
+
+    @jax.jit
+    def scanned(p, obs):
+        def body(acc, i):
+            return acc + apply(p, obs + i).sum(), None
+
+        return jax.lax.scan(body, 0.0, jnp.arange(N_ITER, dtype=jnp.float32))[0]
+
+    jax.block_until_ready(scanned(params, x))
+    start = time.perf_counter()
+    jax.block_until_ready(scanned(params, x))
+    return (time.perf_counter() - start) / N_ITER
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=8, help="vmapped parameter sets for the forward")
+    n_seeds = p.parse_args(argv).seeds
     for conv in (nn.Conv, MatmulConv):
         alone, in_loop = _time(conv)
         print(
             f"{conv.__name__:>10} grad, 128 maps: alone {alone * 1e3:6.1f} ms, "
             f"in fori_loop {in_loop * 1e3:6.1f} ms"
+        )
+    for conv in (nn.Conv, MatmulConv):
+        one, many = _time_forward(conv, 0), _time_forward(conv, n_seeds)
+        print(
+            f"{conv.__name__:>10} forward in scan, 128 maps: one seed {one * 1e3:6.1f} ms, "
+            f"{n_seeds} vmapped seeds {many * 1e3:6.1f} ms ({many / n_seeds * 1e3:.1f} per seed)"
         )
 
 

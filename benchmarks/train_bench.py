@@ -61,7 +61,7 @@ def _measure(n_seeds: int, capacity: int | None, chunk: int, reps: int, profile:
     cfg = bench_config(capacity)
     cfg = dataclasses.replace(cfg, learning_starts=8 * cfg.n_envs)
     team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
-    tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
+    tr = T.make_trainer(cfg, env, env.default_params, team, mixer, n_runs=n_seeds)
     keys, hps = T.make_runs(jax.random.key(int.from_bytes(os.urandom(4), "little")),
                             [tr.default_hparams()], n_seeds)  # fmt: skip
     runner = jax.block_until_ready(tr.jit_init(keys, hps))

@@ -1,11 +1,12 @@
 """Milliseconds per learner update of the ``make train`` learner on 4L-SmallEmpty, by batch size.
 
-Run as ``python -m benchmarks.update_cost [--batch 8 16 32] [--updates 20] [--reps 3]``. For
-each batch size it fills a replay of 10,000 records with a short training chunk, then times
-``--updates`` updates inside one compiled ``lax.scan`` (the trainer's own ``_update_once``: sample,
-double-Q target, Qatten mix, PER weights and priorities, Adam) and prints the fastest of
-``--reps`` repetitions. The batch sizes run one after the other in one process, so their ratio
-is what to quote on a shared machine.
+Run as ``python -m benchmarks.update_cost [--batch 8 16 32] [--forward-conv matmul xla]
+[--updates 20] [--reps 3]``. For each batch size and each convolution of the passes without
+gradient (``LearnerConfig.forward_conv``; one run, as ``make train``) it fills a replay of
+10,000 records with a short training chunk, then times ``--updates`` updates inside one
+compiled ``lax.scan`` (the trainer's own ``_update_once``: sample, double-Q target, Qatten mix,
+PER weights and priorities, Adam) and prints the fastest of ``--reps`` repetitions. All runs
+are one after the other in one process, so their ratios are what to quote on a shared machine.
 """
 
 from __future__ import annotations
@@ -21,19 +22,20 @@ from benchmarks.train_bench import _modules, bench_config
 from qrainbow_jax import train as T
 
 
-def update_ms(batch_size: int, n_updates: int, reps: int) -> list[float]:
+def update_ms(batch_size: int, n_updates: int, reps: int, forward_conv: str) -> list[float]:
     """ms per update, one value per repetition, for replay batches of ``batch_size``."""
     env = gridworld.make("4L-SmallEmpty")
     cfg = bench_config(10_000)
     replay = dataclasses.replace(cfg.learner.replay, batch_size=batch_size)
-    learner = dataclasses.replace(cfg.learner, replay=replay)
+    learner = dataclasses.replace(cfg.learner, replay=replay, forward_conv=forward_conv)
     cfg = dataclasses.replace(cfg, learning_starts=8 * cfg.n_envs, learner=learner)
     team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
-    tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
+    tr = T.make_trainer(cfg, env, env.default_params, team, mixer, n_runs=1)
     keys, hps = T.make_runs(jax.random.key(1), [tr.default_hparams()], 1)
     runner, _ = tr.jit_run_chunk(tr.jit_init(keys, hps), 20)
     one = jax.block_until_ready(jax.tree.map(lambda x: x[0], runner))
-    st = T._Static(cfg, env, *_modules(tr, one), T._make_buffer(cfg))
+    fwd = T.forward_networks(forward_conv, team, 1)
+    st = T._Static(cfg, env, *_modules(tr, one), T._make_buffer(cfg), forward_team=fwd)
 
     def updates(r):
         def body(carry, k):
@@ -56,13 +58,20 @@ def update_ms(batch_size: int, n_updates: int, reps: int) -> list[float]:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, nargs="+", default=[8, 16, 32], help="batch sizes")
+    p.add_argument(
+        "--forward-conv", nargs="+", default=["matmul", "xla"], choices=["matmul", "xla"]
+    )
     p.add_argument("--updates", type=int, default=20, help="updates per timed repetition")
     p.add_argument("--reps", type=int, default=3)
     args = p.parse_args(argv)
     for bs in args.batch:
-        ms = update_ms(bs, args.updates, args.reps)
-        reps = ", ".join(f"{t:.1f}" for t in ms)
-        print(f"batch {bs}: {min(ms):.1f} ms per update (repetitions {reps})", flush=True)
+        for fc in args.forward_conv:
+            ms = update_ms(bs, args.updates, args.reps, fc)
+            reps = ", ".join(f"{t:.1f}" for t in ms)
+            print(
+                f"batch {bs}, forward_conv {fc}: {min(ms):.1f} ms per update (repetitions {reps})",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ IS_NORMS = ("batch", "buffer")
 BUSY_OBS = ("held", "current")
 IQL_REWARDS = ("team", "agent")
 HEAD_INITS = ("sum", "plain")
+FORWARD_CONVS = ("auto", "matmul", "xla")
 DUELING_MEAN = ("all", "available")
 
 
@@ -207,6 +208,10 @@ class LearnerConfig:
     target_update: str = "hard"
     target_period: int = 1000
     tau: float = 1.0
+    # convolutions of the passes that take no gradient (next-state argmax, target network):
+    # "xla" (lax.conv, faster for one run), "matmul" (MatmulConv's patches + matrix product,
+    # faster under a vmap over runs), "auto" ("xla" when the trainer is told it trains one run)
+    forward_conv: str = "auto"
 
     def __post_init__(self) -> None:
         n = "LearnerConfig"
@@ -221,6 +226,7 @@ class LearnerConfig:
         _range(n, "n_quantiles", self.n_quantiles, 1, integer=True)
         _choice(n, "discount_mode", self.discount_mode, DISCOUNT_MODES)
         _choice(n, "busy_obs", self.busy_obs, BUSY_OBS)
+        _choice(n, "forward_conv", self.forward_conv, FORWARD_CONVS)
         _choice(n, "iql_reward", self.iql_reward, IQL_REWARDS)
         _choice(n, "loss", self.loss, LOSSES)
         _range(n, "huber_delta", self.huber_delta, 0.0, lo_open=True)

@@ -97,6 +97,8 @@ class LearnerSpec:
     cfg: LearnerConfig
     team_networks: Any  # TeamNetworks or a flax module (see module docstring)
     mixer: nn.Module | None
+    # the same networks for the passes that take no gradient (None: team_networks)
+    forward_networks: Any = None
 
 
 @struct.dataclass
@@ -135,14 +137,17 @@ def init_learner(
     team_networks: Any,
     mixer: nn.Module | None,
     example_batch: MacTransition,
+    forward_networks: Any = None,
 ) -> LearnerState:
     """Fresh online params, a bit-identical target copy, optimiser state and step 0.
 
     Runs under ``jit`` (eager flax init is slow); vmap it over keys for several seeds.
+    ``forward_networks``: ``team_networks`` with other convolutions for the passes that take
+    no gradient (``LearnerSpec.forward_networks``; see ``train.forward_networks``).
     """
     if _is_mixed(cfg) and mixer is None:
         raise ValueError(f"mixer.kind={cfg.mixer.kind!r} needs a mixer module, got None")
-    spec = LearnerSpec(cfg, team_networks, mixer if _is_mixed(cfg) else None)
+    spec = LearnerSpec(cfg, team_networks, mixer if _is_mixed(cfg) else None, forward_networks)
     params, target, opt_state = _init_arrays(key, example_batch, spec)
     return LearnerState(params, target, opt_state, jnp.zeros((), jnp.int32), spec)
 
@@ -196,16 +201,22 @@ def team_forward(
 
 
 def agent_q(
-    spec: LearnerSpec, agent_params: Any, obs: jax.Array, noise_key: jax.Array | None
+    spec: LearnerSpec,
+    agent_params: Any,
+    obs: jax.Array,
+    noise_key: jax.Array | None,
+    no_grad: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """Per-agent Q for a batch. obs [B, N, ...] -> (q [B, N, A(, K)], features [B, N, F]).
 
-    With ``cfg.noisy`` and a key, one noise draw is shared by the whole batch.
+    With ``cfg.noisy`` and a key, one noise draw is shared by the whole batch. ``no_grad``:
+    the pass is never differentiated, so it may use ``spec.forward_networks``.
     """
     key = noise_key if spec.cfg.noisy else None
+    nets = spec.forward_networks if no_grad and spec.forward_networks else spec.team_networks
 
     def one(o):
-        q, f, _ = team_forward(spec.team_networks, agent_params, o, key)
+        q, f, _ = team_forward(nets, agent_params, o, key)
         return q, f
 
     return jax.vmap(one)(obs)
@@ -324,9 +335,11 @@ def loss_fn(
     # outside the gradient so its backward pass is never built
     q_online, feats = agent_q(spec, params["agents"], rec.obs, key_online)
     q_next_online, _ = agent_q(
-        spec, jax.lax.stop_gradient(params["agents"]), boot.next_obs, key_online
+        spec, jax.lax.stop_gradient(params["agents"]), boot.next_obs, key_online, no_grad=True
     )
-    q_next_target, f_next_target = agent_q(spec, target_params["agents"], boot.next_obs, key_target)
+    q_next_target, f_next_target = agent_q(
+        spec, target_params["agents"], boot.next_obs, key_target, no_grad=True
+    )
 
     done_next = boot.done_next if cfg.async_macro else jnp.ones_like(boot.done_next)
     a_star = jax.vmap(targets.bootstrap_actions, in_axes=(0, 0, 0, 0, 0, None))(

@@ -50,6 +50,7 @@ best of 5 × 20 calls: forward 4.3 ms, forward+backward 14.6 ms at load ≈ 3 (o
 8.9 ms / 29.6 ms at load ≈ 14.
 """
 
+import functools
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -76,6 +77,11 @@ class MatmulConv(nn.Module):
     compiled loops: there the kernel gradient of ``lax.conv_general_dilated`` runs 15-40x slower
     than on its own (``python -m benchmarks.conv_in_loop``), while a dot's gradient does not.
 
+    ``impl="xla"`` computes the same function with ``lax.conv_general_dilated`` instead: faster
+    for a forward pass that is never differentiated (a target network, an argmax), except under
+    a ``vmap`` over parameter sets, where XLA:CPU runs it as a grouped convolution
+    (``python -m benchmarks.conv_in_loop``).
+
     ``__call__(x: f32[..., H, W, C_in]) -> f32[..., H', W', C_out]``.
     """
 
@@ -83,6 +89,7 @@ class MatmulConv(nn.Module):
     kernel_size: tuple[int, int]
     strides: int = 1
     padding: str = "SAME"  # or "VALID"
+    impl: str = "matmul"  # or "xla" (see above)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -101,6 +108,18 @@ class MatmulConv(nn.Module):
             x = jnp.pad(x, pads)
         elif self.padding != "VALID":
             raise ValueError(f"MatmulConv.padding must be 'SAME' or 'VALID', got {self.padding!r}")
+        if self.impl == "xla":
+            lead = x.shape[:-3]
+            y = jax.lax.conv_general_dilated(
+                x.reshape(-1, *x.shape[-3:]),
+                kernel,
+                (s, s),
+                "VALID",
+                dimension_numbers=("NHWC", "HWIO", "NHWC"),
+            )
+            return y.reshape(*lead, *y.shape[1:]) + bias
+        if self.impl != "matmul":
+            raise ValueError(f"MatmulConv.impl must be 'matmul' or 'xla', got {self.impl!r}")
         hp, wp = x.shape[-3], x.shape[-2]
         oh, ow = (hp - kh) // s + 1, (wp - kw) // s + 1
         if (kh, kw) == (s, s) and (hp, wp) == (oh * s, ow * s):  # non-overlapping patches
@@ -127,6 +146,7 @@ class QMapNet(nn.Module):
     noisy: bool = False
     sigma0: float = 0.5
     n_quantiles: int | None = None
+    conv_impl: str = "matmul"  # MatmulConv.impl: "xla" for passes that take no gradient
 
     @nn.compact
     def __call__(self, obs: jax.Array, deterministic: bool = True):
@@ -134,11 +154,12 @@ class QMapNet(nn.Module):
         s1, s2, bl, w = obs.shape[-3], obs.shape[-2], self.block, self.width
         if s1 % bl or s2 % bl:
             raise ValueError(f"QMapNet needs map sides divisible by {bl}, got {(s1, s2)}")
-        patches = MatmulConv(2 * w, (bl, bl), strides=bl, padding="VALID", name="patch")(obs)
+        conv = functools.partial(MatmulConv, impl=self.conv_impl)
+        patches = conv(2 * w, (bl, bl), strides=bl, padding="VALID", name="patch")(obs)
         x, skip = patches[..., :w], patches[..., w:]  # [..., S/bl, S/bl, w] each
         x = nn.relu(x)
-        x = nn.relu(MatmulConv(w, (3, 3), name="conv1")(x))
-        x = nn.relu(MatmulConv(w, (3, 3), name="conv2")(x))
+        x = nn.relu(conv(w, (3, 3), name="conv1")(x))
+        x = nn.relu(conv(w, (3, 3), name="conv2")(x))
         features = jnp.mean(x, axis=(-3, -2))
         u = nn.relu(nn.Dense(w, name="decode")(x) + skip)
         head = MapQHead(

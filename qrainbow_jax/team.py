@@ -67,6 +67,13 @@ class TeamNetworks:
         if len(rec) != 1:
             raise ValueError("TeamNetworks: modules must be all recurrent or all feed-forward")
 
+    def with_conv_impl(self, impl: str) -> "TeamNetworks":
+        """The same networks (same parameters) with ``conv_impl=impl`` where a module has it."""
+        modules = tuple(
+            m.clone(conv_impl=impl) if hasattr(m, "conv_impl") else m for m in self.modules
+        )
+        return dataclasses.replace(self, modules=modules)
+
     @staticmethod
     def _recurrent(module: nn.Module) -> bool:
         return bool(getattr(module, "recurrent", False))

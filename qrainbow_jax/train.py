@@ -384,6 +384,7 @@ class _Static:
     mixer: Any
     buffer: Any
     guide: Callable[[jax.Array, Any, Any], jax.Array] | None = None
+    forward_team: Any = None  # ``team`` for the learner's passes without gradient (or None)
 
     @property
     def per(self) -> bool:
@@ -448,7 +449,9 @@ def init_runner(
     if st.cfg.learner.multistep == "nstep":  # the learner's example batch is [B, n]
         n = st.cfg.learner.effective_n_steps
         batch1 = jax.tree.map(lambda x: jnp.repeat(x[:, None], n, axis=1), batch1)
-    learner = init_learner(k_learner, st.cfg.learner, st.team, st.mixer, batch1)
+    learner = init_learner(
+        k_learner, st.cfg.learner, st.team, st.mixer, batch1, forward_networks=st.forward_team
+    )
     zi, zf = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
     return RunnerState(
         env_state=env_state,
@@ -704,6 +707,22 @@ class Trainer:
         return runner.decisions >= self.cfg.total_decisions
 
 
+def forward_networks(forward_conv: str, team_networks: Any, n_runs: int | None) -> Any:
+    """The team networks for the learner's passes without gradient, or None (the same ones).
+
+    ``forward_conv`` is ``LearnerConfig.forward_conv``; "auto" picks "xla" for one run and
+    "matmul" otherwise (XLA:CPU's convolution is faster for one parameter set, its grouped
+    convolution under a vmap over runs is slower; ``python -m benchmarks.conv_in_loop``). Both
+    compute the same function of the same parameters (tests/test_networks.py).
+    """
+    impl = forward_conv
+    if impl == "auto":
+        impl = "xla" if n_runs == 1 else "matmul"
+    if impl == "matmul" or not hasattr(team_networks, "with_conv_impl"):
+        return None
+    return team_networks.with_conv_impl(impl)
+
+
 def make_trainer(
     cfg: TrainConfig,
     env: Any,
@@ -711,11 +730,13 @@ def make_trainer(
     team_networks: Any,
     mixer: Any,
     guide: Callable[[jax.Array, Any, Any], jax.Array] | None = None,
+    n_runs: int | None = None,
 ) -> Trainer:
     """Close the pure functions over the static parts and draw the jit boundaries.
 
     ``guide(key, obs, env_state) -> i32[N]`` (one env) is the exploration guide that
-    ``cfg.guide_frac > 0`` needs."""
+    ``cfg.guide_frac > 0`` needs. ``n_runs``: how many runs the caller will vmap (None:
+    unknown), which ``cfg.learner.forward_conv="auto"`` decides by."""
     if getattr(team_networks, "recurrent", False):
         raise ValueError("make_trainer: recurrent agents are not supported by this trainer yet")
     if cfg.guide_frac > 0 and guide is None:
@@ -723,7 +744,8 @@ def make_trainer(
             f"TrainConfig.guide_frac={cfg.guide_frac!r} needs a guide policy; pass guide= or "
             "set guide_frac=0"
         )
-    st = _Static(cfg, env, team_networks, mixer, _make_buffer(cfg), guide)
+    fwd = forward_networks(cfg.learner.forward_conv, team_networks, n_runs)
+    st = _Static(cfg, env, team_networks, mixer, _make_buffer(cfg), guide, fwd)
 
     def init_one(key, hparams):
         return init_runner(st, env_params, key, hparams)

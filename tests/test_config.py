@@ -60,6 +60,7 @@ def test_frozen():
         (lambda: ReplayConfig(capacity=8, batch_size=32), ["batch_size", "capacity"]),
         (lambda: MixerConfig(attend_reg_coef=-1.0), ["attend_reg_coef"]),
         (lambda: MixerConfig(head_init="ones"), ["head_init", "'ones'", "'sum'", "'plain'"]),
+        (lambda: LearnerConfig(forward_conv="gpu"), ["forward_conv", "'gpu'", "'auto'", "'xla'"]),
     ],
 )
 def test_bad_values_name_field_value_and_range(make, words):

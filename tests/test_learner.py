@@ -549,6 +549,13 @@ def test_heterogeneous_qmap_team_with_map_state():
     hp = HyperParams.from_config(cfg)
     ls2, m, td = jax.jit(update)(ls, b, jnp.ones(4), jax.random.key(2), hp)
     assert all(bool(jnp.isfinite(v)) for v in m.values()) and td.shape == (4,)
+    # lax.conv in the passes without gradient (train.forward_networks): the same update
+    fwd = init_learner(jax.random.key(1), cfg, team, mixer, b, team.with_conv_impl("xla"))
+    assert fwd.spec.forward_networks.modules[1].conv_impl == "xla"
+    fwd2, m_x, td_x = jax.jit(update)(fwd, b, jnp.ones(4), jax.random.key(2), hp)
+    np.testing.assert_allclose(td_x, td, rtol=1e-5, atol=1e-6)
+    for a, c in zip(jax.tree.leaves(ls2.params), jax.tree.leaves(fwd2.params), strict=True):
+        np.testing.assert_allclose(c, a, rtol=1e-5, atol=1e-6)
     assert float(m["attend_reg"]) > 0
     acts = acting.greedy_actions(team, ls2.params["agents"], b.obs[0], avail[0])
     assert int(acts[0]) < s * s  # the pushing robot never picks a padded / masked action

@@ -359,9 +359,26 @@ def test_matmul_conv_equals_flax_conv(shape, features, kernel, stride, padding):
     gm = jax.grad(lambda p: (mine.apply(p, x) * w).sum())(p_ref)
     for a, b in zip(jax.tree.leaves(gr), jax.tree.leaves(gm), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
+    xla = MatmulConv(features, (kernel, kernel), strides=stride, padding=padding, impl="xla")
+    np.testing.assert_allclose(xla.apply(p_ref, x), y_ref, rtol=1e-5, atol=1e-5)
+
+
+def test_qmapnet_xla_forward_equals_matmul_forward():
+    """The learner's no-gradient passes may run QMapNet on lax.conv: the same Q-maps."""
+    x = jax.random.uniform(jax.random.key(0), (8, 4, 24, 24, 5))
+    net = QMapNet(2)
+    params = net.init(jax.random.key(1), x[0])
+    q, f = jax.jit(net.apply)(params, x)
+    team = TeamNetworks((0, 0, 0, 0), (net,)).with_conv_impl("xla")
+    assert team.modules[0].conv_impl == "xla" and net.conv_impl == "matmul"
+    q_x, f_x = jax.jit(team.modules[0].apply)(params, x)
+    np.testing.assert_allclose(q_x, q, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(f_x, f, rtol=1e-5, atol=1e-5)
 
 
 def test_matmul_conv_rejects_unknown_padding():
     x = jnp.ones((1, 6, 6, 2))
     with pytest.raises(ValueError, match="'SAME' or 'VALID'.*'FULL'"):
         MatmulConv(4, (3, 3), padding="FULL").init(jax.random.key(0), x)
+    with pytest.raises(ValueError, match="'matmul' or 'xla'.*'cuda'"):
+        MatmulConv(4, (3, 3), impl="cuda").init(jax.random.key(0), x)

@@ -390,6 +390,15 @@ class _Static:
     def per(self) -> bool:
         return self.cfg.learner.replay.per
 
+    @property
+    def noisy(self) -> bool:
+        return self.cfg.learner.noisy
+
+    @property
+    def acting_team(self) -> Any:
+        """The networks for acting and evaluation (no gradient): ``forward_team`` if set."""
+        return self.forward_team if self.forward_team is not None else self.team
+
 
 def _make_buffer(cfg: TrainConfig):
     rp = cfg.learner.replay
@@ -494,7 +503,7 @@ def select(st: _Static, r: RunnerState, eps: jax.Array, key: jax.Array) -> jax.A
     def explore(eps_random, key):
         def act(k, held, mask, decide, current):
             return acting.select_actions(
-                st.team, agents, held, mask, decide, current, eps_random, k, st.cfg.learner.noisy
+                st.acting_team, agents, held, mask, decide, current, eps_random, k, st.noisy
             )
 
         keys = jax.random.split(key, st.cfg.n_envs)
@@ -681,7 +690,14 @@ def evaluate(
     else:
         params, agents = env_params, runner_or_params
     return evaluation.evaluate_policy(
-        key, agents, st.env, params, st.team, n_episodes, st.cfg.eval_eps, st.cfg.eval_max_steps
+        key,
+        agents,
+        st.env,
+        params,
+        st.acting_team,
+        n_episodes,
+        st.cfg.eval_eps,
+        st.cfg.eval_max_steps,
     )
 
 

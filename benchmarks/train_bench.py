@@ -127,14 +127,7 @@ def _profile(tr, env, runner, n: int) -> dict:
 
         return jax.lax.scan(body, 0, jax.random.split(r.key, n))
 
-    def update_only(r):
-        def body(carry, k):
-            learner, buf = carry
-            learner, buf, m = T._update_once(st, r.hparams, 0.5, k, learner, buf)
-            return (learner, buf), m["loss"]
-
-        return jax.lax.scan(body, (r.learner, r.buffer), jax.random.split(r.key, n))
-
+    update_only = updates_scan(st, n)
     res = {}
     for name, fn in (("env_step", env_only), ("acting", act_only), ("update", update_only)):
         f = jax.jit(fn)
@@ -143,6 +136,23 @@ def _profile(tr, env, runner, n: int) -> dict:
         res[f"{name}_ms"] = 1e3 * dt / n
         res[f"{name}_cpu_ms"] = 1e3 * cpu / n
     return res
+
+
+def updates_scan(st, n: int):
+    """``runner -> ((learner, buffer), losses)``: ``n`` trainer updates in one scan (one run)."""
+    import jax
+
+    from qrainbow_jax import train as T
+
+    def run(r):
+        def body(carry, k):
+            learner, buf = carry
+            learner, buf, m = T._update_once(st, r.hparams, 0.5, k, learner, buf)
+            return (learner, buf), m["loss"]
+
+        return jax.lax.scan(body, (r.learner, r.buffer), jax.random.split(r.key, n))
+
+    return run
 
 
 def _modules(tr, runner):

@@ -18,7 +18,7 @@ import time
 import jax
 
 import gridworld
-from benchmarks.train_bench import _modules, bench_config
+from benchmarks.train_bench import _modules, bench_config, updates_scan
 from qrainbow_jax import train as T
 
 
@@ -37,15 +37,7 @@ def update_ms(batch_size: int, n_updates: int, reps: int, forward_conv: str) -> 
     fwd = T.forward_networks(forward_conv, team, 1)
     st = T._Static(cfg, env, *_modules(tr, one), T._make_buffer(cfg), forward_team=fwd)
 
-    def updates(r):
-        def body(carry, k):
-            learner, buf = carry
-            learner, buf, m = T._update_once(st, r.hparams, 0.5, k, learner, buf)
-            return (learner, buf), m["loss"]
-
-        return jax.lax.scan(body, (r.learner, r.buffer), jax.random.split(r.key, n_updates))
-
-    run = jax.jit(updates).lower(one).compile()
+    run = jax.jit(updates_scan(st, n_updates)).lower(one).compile()
     jax.block_until_ready(run(one))
     out = []
     for _ in range(reps):

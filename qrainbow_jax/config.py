@@ -208,7 +208,8 @@ class LearnerConfig:
     target_update: str = "hard"
     target_period: int = 1000
     tau: float = 1.0
-    # convolutions of the passes that take no gradient (next-state argmax, target network):
+    # convolutions of the passes that take no gradient (next-state argmax, target network,
+    # acting and evaluation in the trainer):
     # "xla" (lax.conv, faster for one run), "matmul" (MatmulConv's patches + matrix product,
     # faster under a vmap over runs), "auto" ("xla" when the trainer is told it trains one run)
     forward_conv: str = "auto"

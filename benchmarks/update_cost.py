@@ -34,8 +34,8 @@ def update_ms(batch_size: int, n_updates: int, reps: int, forward_conv: str) -> 
     keys, hps = T.make_runs(jax.random.key(1), [tr.default_hparams()], 1)
     runner, _ = tr.jit_run_chunk(tr.jit_init(keys, hps), 20)
     one = jax.block_until_ready(jax.tree.map(lambda x: x[0], runner))
-    fwd = T.forward_networks(forward_conv, team, 1)
-    st = T._Static(cfg, env, *_modules(tr, one), T._make_buffer(cfg), forward_team=fwd)
+    # the update reads its networks from the runner's learner spec, built by make_trainer
+    st = T._Static(cfg, env, *_modules(tr, one), T._make_buffer(cfg))
 
     run = jax.jit(updates_scan(st, n_updates)).lower(one).compile()
     jax.block_until_ready(run(one))

@@ -213,7 +213,8 @@ def agent_q(
     the pass is never differentiated, so it may use ``spec.forward_networks``.
     """
     key = noise_key if spec.cfg.noisy else None
-    nets = spec.forward_networks if no_grad and spec.forward_networks else spec.team_networks
+    use_forward = no_grad and spec.forward_networks is not None
+    nets = spec.forward_networks if use_forward else spec.team_networks
 
     def one(o):
         q, f, _ = team_forward(nets, agent_params, o, key)

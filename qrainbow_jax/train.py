@@ -68,8 +68,10 @@ One iteration (all inside the compiled program)
    or with their maps now and the env's ``kept_action`` ("current"). Maps are quantised
    (``storage_dtype``) and added to replay.
 5. Once ``decisions >= learning_starts`` and the buffer can sample, the update credit grows by
-   (decisions this iteration) / ``train_freq``; floor(credit) updates run (at most
-   ``max_updates_per_iteration``) in a ``lax.while_loop``: sample with β, decode, learner
+   (decisions this iteration) / ``train_freq`` (or, with ``updates_per_iteration`` = u set,
+   floor((t+1)·u) − floor(t·u) updates run at iteration t: the same count in every run of a
+   vmap); floor(credit) updates run (at most ``max_updates_per_iteration``) in a
+   ``lax.while_loop``: sample with β, decode, learner
    ``update`` (which also does the target update every ``target_period`` updates; with
    ``multistep="nstep"`` each sampled record comes with the same env's next n−1 records,
    :func:`replay_windows`), then PER
@@ -118,6 +120,13 @@ class TrainConfig:
       n_envs: environments stepped side by side per run.
       total_decisions: training budget in robot decisions (reference 4 robots: 160k).
       train_freq: robot decisions per update (reference: n_robots = 4).
+      updates_per_iteration: None (default): one update per ``train_freq`` decisions of the
+        run, so the count of an iteration follows how many robots decided in it. A number u:
+        u updates per iteration on average, spread by the iteration index alone, so that every
+        run of a vmap over seeds or settings does the same number in each iteration. Under a
+        vmap the update loop runs as many trips as the busiest run needs and computes every
+        run's update on each trip, so the decision-based count wastes the trips where runs
+        differ (``python -m benchmarks.train_bench --updates-per-iteration``).
       max_updates_per_iteration: cap on the updates of one iteration (static loop bound).
       learning_starts: robot decisions before the first update (None: 2.5% of the budget).
       eps_start, eps_end, eps_decay_frac: ε-greedy schedule, linear over
@@ -140,6 +149,7 @@ class TrainConfig:
     n_envs: int = 8
     total_decisions: int = 160_000
     train_freq: float = 4.0
+    updates_per_iteration: float | None = None
     max_updates_per_iteration: int = 8
     learning_starts: int | None = None
     eps_start: float = 1.0
@@ -171,6 +181,14 @@ class TrainConfig:
         if self.learning_starts is not None:
             _positive_int("learning_starts", self.learning_starts, 0)
         _number("train_freq", self.train_freq, 0.0, math.inf, lo_open=True)
+        if self.updates_per_iteration is not None:
+            _number(
+                "updates_per_iteration",
+                self.updates_per_iteration,
+                0.0,
+                float(self.max_updates_per_iteration),
+                lo_open=True,
+            )
         _number("eps_start", self.eps_start, 0.0, 1.0)
         _number("eps_end", self.eps_end, 0.0, 1.0)
         _number("eps_decay_frac", self.eps_decay_frac, 0.0, 1.0, lo_open=True)
@@ -600,7 +618,12 @@ def _n_updates(st: _Static, r: RunnerState, new_decisions: jax.Array):
     started = (r.decisions >= cfg.learning_starts_decisions) & st.buffer.can_sample(
         r.buffer, cfg.learner.replay.batch_size
     )
-    credit = r.update_credit + jnp.where(started, new_decisions / cfg.train_freq, 0.0)
+    if cfg.updates_per_iteration is None:
+        earned = new_decisions / cfg.train_freq
+    else:  # by the iteration index only: the same in every vmapped run once it has started
+        u, t = jnp.float32(cfg.updates_per_iteration), r.iteration.astype(jnp.float32)
+        earned = jnp.floor((t + 1.0) * u) - jnp.floor(t * u)
+    credit = r.update_credit + jnp.where(started, earned, 0.0)
     cap = cfg.max_updates_per_iteration
     n = jnp.minimum(jnp.floor(credit), cap).astype(jnp.int32)
     return n, jnp.minimum(credit - n, cap)

@@ -360,6 +360,36 @@ def test_vmapped_settings_equal_sequential_runs(trainer, single_runs):
     assert not np.allclose(both.loss[0], both.loss[1]), "two lrs should train differently"
 
 
+def test_updates_per_iteration_gives_every_run_the_same_count():
+    """A fixed per-iteration schedule: floor((t+1)u) - floor(tu) updates at iteration t from
+    the learning start, equal across vmapped seeds, and the vmapped runs equal single ones."""
+    u = 1.5
+    cfg = tiny_cfg(updates_per_iteration=u)
+    team, mixer = T.build_networks(cfg.learner, ENV.robot_types, ENV.n_action_channels)
+    tr = T.make_trainer(cfg, ENV, ENV.default_params, team, mixer)
+    keys, hps = T.make_runs(jax.random.key(11), [tr.default_hparams()], 2)
+    both = tr.jit_run_chunk(tr.jit_init(keys, hps), 3 * CHUNK)[1]
+    n = np.asarray(both.n_updates)
+    t = np.arange(3 * CHUNK)
+    expected = np.floor((t + 1) * u) - np.floor(t * u)
+    started = n.sum(axis=0) > 0
+    assert started.any() and not started[0], "the chunk should pass the learning start"
+    firsts = [int(np.argmax(n[run] > 0)) for run in range(2)]
+    for run, first in enumerate(firsts):
+        assert (n[run, :first] == 0).all()
+        np.testing.assert_array_equal(n[run, first:], expected[first:])
+    np.testing.assert_array_equal(n[0, max(firsts) :], n[1, max(firsts) :])
+    for run in range(2):
+        pick = lambda x, run=run: x[run : run + 1]  # noqa: E731
+        one = tr.jit_run_chunk(tr.jit_init(pick(keys), jax.tree.map(pick, hps)), 3 * CHUNK)[1]
+        np.testing.assert_array_equal(one.updates[0], both.updates[run])
+        np.testing.assert_allclose(one.loss[0], both.loss[run], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="updates_per_iteration=9"):
+        tiny_cfg(updates_per_iteration=9, max_updates_per_iteration=8)
+    with pytest.raises(ValueError, match="updates_per_iteration=0"):
+        tiny_cfg(updates_per_iteration=0)
+
+
 def test_same_key_same_metrics_different_seeds_differ(trainer):
     hp = settings(trainer, 1e-3)
     keys, hps = T.make_runs(jax.random.key(3), hp * 2, 1)  # same key twice

@@ -22,7 +22,7 @@ cfg = bench_config(cap)
 starts = int(sys.argv[2]) if len(sys.argv) > 2 else 8 * cfg.n_envs
 cfg = dataclasses.replace(cfg, learning_starts=starts)
 team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
-tr = T.make_trainer(cfg, env, env.default_params, team, mixer, n_runs=1)
+tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
 keys, hps = T.make_runs(jax.random.key(1), [tr.default_hparams()], 1)
 runner = jax.block_until_ready(tr.jit_init(keys, hps))
 t0 = time.perf_counter()

@@ -30,7 +30,7 @@ def update_ms(batch_size: int, n_updates: int, reps: int, forward_conv: str) -> 
     learner = dataclasses.replace(cfg.learner, replay=replay, forward_conv=forward_conv)
     cfg = dataclasses.replace(cfg, learning_starts=8 * cfg.n_envs, learner=learner)
     team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
-    tr = T.make_trainer(cfg, env, env.default_params, team, mixer, n_runs=1)
+    tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
     keys, hps = T.make_runs(jax.random.key(1), [tr.default_hparams()], 1)
     runner, _ = tr.jit_run_chunk(tr.jit_init(keys, hps), 20)
     one = jax.block_until_ready(jax.tree.map(lambda x: x[0], runner))

@@ -53,10 +53,8 @@ def make_env(scenario: str, overrides: dict[str, Any]) -> tuple[Any, Any]:
     return env, env.default_params
 
 
-def build_trainer(
-    env: Any, env_params: Any, learner: Any, train: qt.TrainConfig, n_runs: int | None = None
-) -> Any:
-    """The trainer; ``n_runs`` (settings × seeds in one program) picks the forward convolutions."""
+def build_trainer(env: Any, env_params: Any, learner: Any, train: qt.TrainConfig) -> Any:
+    """The trainer of one member run (the program vmaps it over settings × seeds)."""
     team, mixer = qt.build_networks(learner, env.robot_types, env.n_action_channels)
     guide = None
     if train.guide_frac > 0:  # the scripted heuristic guides exploration (train.guide_frac)
@@ -65,7 +63,7 @@ def build_trainer(
         def guide(key, obs, state):
             return policies.scripted_policy(key, obs, state, env)
 
-    return qt.make_trainer(train, env, env_params, team, mixer, guide, n_runs=n_runs)
+    return qt.make_trainer(train, env, env_params, team, mixer, guide)
 
 
 def hyperparams(learner: Any, train: qt.TrainConfig) -> qt.TrainHyperParams:

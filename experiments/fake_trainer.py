@@ -147,9 +147,7 @@ def make_train(learner: Any, fields: dict[str, Any]) -> TrainConfig:
     return TrainConfig(**fields)
 
 
-def build_trainer(
-    env: Any, env_params: Any, learner: Any, train: TrainConfig, n_runs: int | None = None
-) -> FakeTrainer:
+def build_trainer(env: Any, env_params: Any, learner: Any, train: TrainConfig) -> FakeTrainer:
     return FakeTrainer(train)
 
 

@@ -2,7 +2,7 @@
 
 A *backend* is a module with ``TrainConfig``, ``ALGOS``, ``SWEEPABLE`` (sweep name -> config
 key), ``make_env(scenario, env_overrides) -> (env, env_params)``,
-``build_trainer(env, env_params, learner_cfg, train_cfg, n_runs) -> Trainer``,
+``build_trainer(env, env_params, learner_cfg, train_cfg) -> Trainer``,
 ``hyperparams(learner_cfg, train_cfg) -> pytree`` (one setting) and
 ``greedy_policy(trainer, member_runner) -> policy(key, obs, state, env)``, optionally
 ``validate(learner_cfg, train_cfg, options)``. The real one is :mod:`experiments.backend`; the
@@ -42,9 +42,8 @@ class Program:
         configs = st.configs_of(resolved, backend)
         self.learner_cfg, self.train_cfg = configs[0]
         self.env, self.env_params = backend.make_env(resolved["scenario"], dict(resolved["env"]))
-        n_runs = len(configs) * len(resolved["seed_values"])
         self.trainer = backend.build_trainer(
-            self.env, self.env_params, self.learner_cfg, self.train_cfg, n_runs
+            self.env, self.env_params, self.learner_cfg, self.train_cfg
         )
         hps = [backend.hyperparams(lc, tc) for lc, tc in configs]
         self.hparams = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *hps)

@@ -210,8 +210,8 @@ class LearnerConfig:
     tau: float = 1.0
     # convolutions of the passes that take no gradient (next-state argmax, target network,
     # acting and evaluation in the trainer):
-    # "xla" (lax.conv, faster for one run), "matmul" (MatmulConv's patches + matrix product,
-    # faster under a vmap over runs), "auto" ("xla" when the trainer is told it trains one run)
+    # "xla" (lax.conv, one convolution per run under a vmap over runs; faster), "matmul"
+    # (MatmulConv's patches + matrix product, as the differentiated pass), "auto" (= "xla")
     forward_conv: str = "auto"
 
     def __post_init__(self) -> None:

@@ -57,6 +57,7 @@ from typing import ClassVar
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 
 from qrainbow_jax.heads import MapQHead, VectorQHead
 from qrainbow_jax.noisy import NOISE_RNG
@@ -69,6 +70,43 @@ def _same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
     return total // 2, total - total // 2
 
 
+def _lax_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+    """ "VALID" ``lax.conv_general_dilated`` of f32[..., H, W, C] maps with f32[kh, kw, C, O]."""
+    lead = x.shape[:-3]
+    y = jax.lax.conv_general_dilated(
+        x.reshape(-1, *x.shape[-3:]),
+        kernel,
+        (stride, stride),
+        "VALID",
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+    return y.reshape(*lead, *y.shape[1:])
+
+
+@functools.cache
+def _kernelwise_conv(stride: int):
+    """``_lax_conv`` whose ``vmap`` over kernels runs one plain convolution per kernel
+    (``lax.map``) instead of the grouped convolution that ``vmap`` makes of it, which XLA:CPU
+    runs several times slower (``python -m benchmarks.conv_in_loop``). A ``vmap`` over the maps
+    alone only adds a leading axis. Forward only: ``custom_vmap`` has no reverse-mode rule, so
+    ``impl="xla"`` serves the passes that take no gradient."""
+
+    @custom_vmap
+    def conv(x, kernel):
+        return _lax_conv(x, kernel, stride)
+
+    @conv.def_vmap
+    def _rule(axis_size, in_batched, x, kernel):
+        x_batched, kernel_batched = in_batched
+        if not kernel_batched:
+            return conv(x, kernel), True
+        if not x_batched:
+            x = jnp.broadcast_to(x, (axis_size, *x.shape))
+        return jax.lax.map(lambda xk: conv(*xk), (x, kernel)), True
+
+    return conv
+
+
 class MatmulConv(nn.Module):
     """A 2-D convolution written as patch extraction + one matrix product.
 
@@ -78,9 +116,10 @@ class MatmulConv(nn.Module):
     than on its own (``python -m benchmarks.conv_in_loop``), while a dot's gradient does not.
 
     ``impl="xla"`` computes the same function with ``lax.conv_general_dilated`` instead: faster
-    for a forward pass that is never differentiated (a target network, an argmax), except under
-    a ``vmap`` over parameter sets, where XLA:CPU runs it as a grouped convolution
-    (``python -m benchmarks.conv_in_loop``).
+    for a forward pass that is never differentiated (a target network, an argmax). Under a
+    ``vmap`` over parameter sets (seeds) it runs one convolution per parameter set rather than
+    the grouped convolution XLA:CPU is slow at (``_kernelwise_conv``); it cannot be
+    differentiated.
 
     ``__call__(x: f32[..., H, W, C_in]) -> f32[..., H', W', C_out]``.
     """
@@ -109,15 +148,7 @@ class MatmulConv(nn.Module):
         elif self.padding != "VALID":
             raise ValueError(f"MatmulConv.padding must be 'SAME' or 'VALID', got {self.padding!r}")
         if self.impl == "xla":
-            lead = x.shape[:-3]
-            y = jax.lax.conv_general_dilated(
-                x.reshape(-1, *x.shape[-3:]),
-                kernel,
-                (s, s),
-                "VALID",
-                dimension_numbers=("NHWC", "HWIO", "NHWC"),
-            )
-            return y.reshape(*lead, *y.shape[1:]) + bias
+            return _kernelwise_conv(s)(x, kernel) + bias
         if self.impl != "matmul":
             raise ValueError(f"MatmulConv.impl must be 'matmul' or 'xla', got {self.impl!r}")
         hp, wp = x.shape[-3], x.shape[-2]

@@ -746,17 +746,18 @@ class Trainer:
         return runner.decisions >= self.cfg.total_decisions
 
 
-def forward_networks(forward_conv: str, team_networks: Any, n_runs: int | None) -> Any:
+def forward_networks(forward_conv: str, team_networks: Any) -> Any:
     """The team networks for the learner's passes without gradient, or None (the same ones).
 
-    ``forward_conv`` is ``LearnerConfig.forward_conv``; "auto" picks "xla" for one run and
-    "matmul" otherwise (XLA:CPU's convolution is faster for one parameter set, its grouped
-    convolution under a vmap over runs is slower; ``python -m benchmarks.conv_in_loop``). Both
-    compute the same function of the same parameters (tests/test_networks.py).
+    ``forward_conv`` is ``LearnerConfig.forward_conv``; "auto" picks "xla": XLA:CPU's
+    convolution is faster than ``MatmulConv`` for a forward pass, for one run and, as it runs
+    one convolution per run under a vmap over runs, for many (``python -m
+    benchmarks.conv_in_loop``: 1.4 against 2.2 ms for one seed, 3.5 against 4.8 ms per seed
+    with 64). Both compute the same function of the same parameters (tests/test_networks.py).
     """
     impl = forward_conv
     if impl == "auto":
-        impl = "xla" if n_runs == 1 else "matmul"
+        impl = "xla"
     if impl == "matmul" or not hasattr(team_networks, "with_conv_impl"):
         return None
     return team_networks.with_conv_impl(impl)
@@ -769,13 +770,11 @@ def make_trainer(
     team_networks: Any,
     mixer: Any,
     guide: Callable[[jax.Array, Any, Any], jax.Array] | None = None,
-    n_runs: int | None = None,
 ) -> Trainer:
     """Close the pure functions over the static parts and draw the jit boundaries.
 
     ``guide(key, obs, env_state) -> i32[N]`` (one env) is the exploration guide that
-    ``cfg.guide_frac > 0`` needs. ``n_runs``: how many runs the caller will vmap (None:
-    unknown), which ``cfg.learner.forward_conv="auto"`` decides by."""
+    ``cfg.guide_frac > 0`` needs."""
     if getattr(team_networks, "recurrent", False):
         raise ValueError("make_trainer: recurrent agents are not supported by this trainer yet")
     if cfg.guide_frac > 0 and guide is None:
@@ -783,7 +782,7 @@ def make_trainer(
             f"TrainConfig.guide_frac={cfg.guide_frac!r} needs a guide policy; pass guide= or "
             "set guide_frac=0"
         )
-    fwd = forward_networks(cfg.learner.forward_conv, team_networks, n_runs)
+    fwd = forward_networks(cfg.learner.forward_conv, team_networks)
     st = _Static(cfg, env, team_networks, mixer, _make_buffer(cfg), guide, fwd)
 
     def init_one(key, hparams):

@@ -376,6 +376,31 @@ def test_qmapnet_xla_forward_equals_matmul_forward():
     np.testing.assert_allclose(f_x, f, rtol=1e-5, atol=1e-5)
 
 
+def test_xla_forward_under_a_vmap_over_parameter_sets():
+    """impl="xla" under vmaps over seeds' parameters (one convolution per seed) and over maps
+    only (shared parameters), nested as in the trainer: the same Q-maps as MatmulConv."""
+    seeds = 3
+    x = jax.random.uniform(jax.random.key(0), (seeds, 2, 4, 24, 24, 5))  # [seed, env, agent]
+    net = QMapNet(2)
+    params = jax.vmap(lambda k: net.init(k, x[0, 0]))(jax.random.split(jax.random.key(1), seeds))
+    xla = net.clone(conv_impl="xla")
+
+    def per_seed(module):
+        def run(p, obs):  # the envs share the seed's parameters
+            return jax.vmap(lambda o: module.apply(p, o))(obs)
+
+        return jax.jit(jax.vmap(run))
+
+    q, f = per_seed(net)(params, x)
+    q_x, f_x = per_seed(xla)(params, x)
+    np.testing.assert_allclose(q_x, q, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(f_x, f, rtol=1e-5, atol=1e-5)
+    shared_maps = x[0, 0]  # the seeds' parameters on the same maps (the maps not batched)
+    q_ref = jax.jit(jax.vmap(net.apply, in_axes=(0, None)))(params, shared_maps)[0]
+    q_x = jax.jit(jax.vmap(xla.apply, in_axes=(0, None)))(params, shared_maps)[0]
+    np.testing.assert_allclose(q_x, q_ref, rtol=1e-5, atol=1e-5)
+
+
 def test_matmul_conv_rejects_unknown_padding():
     x = jnp.ones((1, 6, 6, 2))
     with pytest.raises(ValueError, match="'SAME' or 'VALID'.*'FULL'"):

@@ -306,18 +306,16 @@ def test_nstep_trainer_updates_with_finite_losses():
 # ------------------------------------------------------------------ runner
 
 
-def test_forward_networks_follow_the_number_of_runs():
-    """forward_conv="auto": lax.conv in the no-gradient passes of one run, else MatmulConv."""
+def test_forward_networks_choice():
+    """forward_conv="auto": lax.conv in the no-gradient passes for any number of runs."""
     from qrainbow_jax.networks import MLPAgent, QMapNet
     from qrainbow_jax.team import TeamNetworks
 
     team = TeamNetworks((0, 0), (QMapNet(1, width=8),))
-    assert T.forward_networks("auto", team, 1).modules[0].conv_impl == "xla"
-    assert T.forward_networks("auto", team, 2) is None
-    assert T.forward_networks("auto", team, None) is None
-    assert T.forward_networks("xla", team, 8).modules[0].conv_impl == "xla"
-    assert T.forward_networks("matmul", team, 1) is None
-    assert T.forward_networks("xla", MLPAgent(4), 1) is None  # no convolutions to swap
+    assert T.forward_networks("auto", team).modules[0].conv_impl == "xla"
+    assert T.forward_networks("xla", team).modules[0].conv_impl == "xla"
+    assert T.forward_networks("matmul", team) is None
+    assert T.forward_networks("xla", MLPAgent(4)) is None  # no convolutions to swap
 
 
 def test_runner_shapes(trainer):

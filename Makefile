@@ -47,13 +47,13 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.env_bench
 	$(PY) -m benchmarks.learner_bench
-	$(PY) -m benchmarks.train_bench --seeds 1 8 64 --chunk 30 --reps 2 --profile
+	$(PY) -m benchmarks.train_bench --seeds 1 8 64 --chunk 30 --reps 2 --profile --updates-per-iteration none 2.75
 	$(PY) -m benchmarks.smax_bench
 	$(PY) -m benchmarks.report
 
 # End-to-end training and SMAX throughput: slow on 2 cores (see README, Known gaps).
 bench-train: $(STAMP)
-	$(PY) -m benchmarks.train_bench --seeds 1 8 64 --chunk 30 --reps 2 --profile
+	$(PY) -m benchmarks.train_bench --seeds 1 8 64 --chunk 30 --reps 2 --profile --updates-per-iteration none 2.75
 
 bench-smax: $(STAMP)
 	$(PY) -m benchmarks.smax_bench
@@ -62,8 +62,8 @@ report: $(STAMP)
 	$(PY) -m benchmarks.report
 
 # The main job: Qrainbow on the default scenario, one seed, then a 20-episode evaluation beside
-# the random and scripted policies (2 min 46 s to 4 min 1 s on a quiet 2-core machine with a warm
-# compile cache; README "Training").
+# the random and scripted policies (3 min 26 s from a fresh checkout, 2 min 46 s to 3 min 44 s
+# with .venv present on quiet 2-core machines; README "Quick start").
 TRAIN_STEPS ?= 24000
 train: $(STAMP)
 	$(PY) -m experiments.train --scenario 4L-SmallEmpty --algo qrainbow --steps $(TRAIN_STEPS) \

@@ -5,11 +5,14 @@ per map, as a TD loss picks) for 128 maps (32 samples × 4 robots, 24 × 24 × 5
 QMapNet layer stack built from ``nn.Conv`` and from ``MatmulConv``, each jitted alone and inside
 a ``lax.fori_loop`` (where the trainer runs its updates). Prints ms per gradient, then ms per
 forward pass inside a ``lax.scan`` (the target and next-state passes of an update take no
-gradient) for one seed and for a ``vmap`` over ``--seeds`` seeds' parameters (default 8).
+gradient) for one seed and for a ``vmap`` over ``--seeds`` seeds' parameters (default 8):
+``nn.Conv`` (a grouped convolution under that vmap), ``MatmulConv`` and ``MatmulConv(impl="xla")``
+(``lax.conv``, one convolution per seed under the vmap).
 """
 
 from __future__ import annotations
 
+import functools
 import time
 
 import flax.linen as nn
@@ -100,10 +103,12 @@ def main(argv: list[str] | None = None) -> None:
             f"{conv.__name__:>10} grad, 128 maps: alone {alone * 1e3:6.1f} ms, "
             f"in fori_loop {in_loop * 1e3:6.1f} ms"
         )
-    for conv in (nn.Conv, MatmulConv):
+    kernelwise = functools.partial(MatmulConv, impl="xla")
+    names = {nn.Conv: "Conv", MatmulConv: "MatmulConv", kernelwise: "impl=xla"}
+    for conv in (nn.Conv, MatmulConv, kernelwise):
         one, many = _time_forward(conv, 0), _time_forward(conv, n_seeds)
         print(
-            f"{conv.__name__:>10} forward in scan, 128 maps: one seed {one * 1e3:6.1f} ms, "
+            f"{names[conv]:>10} forward in scan, 128 maps: one seed {one * 1e3:6.1f} ms, "
             f"{n_seeds} vmapped seeds {many * 1e3:6.1f} ms ({many / n_seeds * 1e3:.1f} per seed)"
         )
 

@@ -200,18 +200,24 @@ def _profile(tr, env, runner, n: int) -> dict:
 
 
 def updates_scan(st, n: int):
-    """``runner -> ((learner, buffer), losses)``: ``n`` trainer updates in one scan (one run)."""
+    """``runner -> ((learner, buffer without its items), losses)``: ``n`` trainer updates in
+    one scan (one run). The stored records stay out of the carry and out of the result, as in
+    the trainer, so that neither the loop nor the call copies the replay array."""
     import jax
 
     from qrainbow_jax import train as T
 
     def run(r):
-        def body(carry, k):
-            learner, buf = carry
-            learner, buf, m = T._update_once(st, r.hparams, 0.5, k, learner, buf)
-            return (learner, buf), m["loss"]
+        items = r.buffer.items  # read-only: out of the carry, as in ``T.run_updates``
 
-        return jax.lax.scan(body, (r.learner, r.buffer), jax.random.split(r.key, n))
+        def body(carry, k):
+            learner, rest = carry
+            buf = rest.replace(items=items)
+            learner, buf, m = T._update_once(st, r.hparams, 0.5, k, learner, buf)
+            return (learner, buf.replace(items=None)), m["loss"]
+
+        init = (r.learner, r.buffer.replace(items=None))
+        return jax.lax.scan(body, init, jax.random.split(r.key, n))
 
     return run
 

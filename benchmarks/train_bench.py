@@ -128,7 +128,9 @@ def _measure(
             if st0 is not None and st1 is not None:  # jiffies are 1/100 s per core
                 rec["steal"].append((st1 - st0) / 100.0 / (dt * (os.cpu_count() or 1)))
     rows = []
-    for upi, (tr, env, _, compile_s), rec, r in zip(schedules, built, log, runners, strict=True):
+    for i, (upi, (tr, env, _, compile_s), rec, r) in enumerate(
+        zip(schedules, built, log, runners, strict=True)
+    ):
         dt, decs, ups = float(np.sum(rec["s"])), float(np.sum(rec["dec"])), float(np.sum(rec["up"]))
         row = {
             "n_seeds": n_seeds,
@@ -152,7 +154,7 @@ def _measure(
             # of the whole child process, which holds every schedule's program and state
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
-        if profile and upi is None:
+        if profile and i == 0:  # the parts of an iteration: one schedule is enough
             one = jax.tree.map(lambda x: x[0], r)
             row["profile"] = _profile(tr, env, one, chunk)
         rows.append(row)

@@ -190,7 +190,7 @@ def _profile(tr, env, runner, n: int) -> dict:
 
         return jax.lax.scan(body, 0, jax.random.split(r.key, n))
 
-    update_only = updates_scan(st, n)
+    update_only = updates_loop(st, n)
     res = {}
     for name, fn in (("env_step", env_only), ("acting", act_only), ("update", update_only)):
         f = jax.jit(fn)
@@ -201,25 +201,17 @@ def _profile(tr, env, runner, n: int) -> dict:
     return res
 
 
-def updates_scan(st, n: int):
-    """``runner -> ((learner, buffer without its items), losses)``: ``n`` trainer updates in
-    one scan (one run). The stored records stay out of the carry and out of the result, as in
-    the trainer, so that neither the loop nor the call copies the replay array."""
-    import jax
+def updates_loop(st, n: int):
+    """``runner -> (learner, loss sums)``: ``n`` updates through the trainer's own update loop
+    (``T.run_updates``, one run), which keeps the stored records out of its carry. Only the
+    learner and the sums come back, so the call does not copy the replay array either."""
+    import jax.numpy as jnp
 
     from qrainbow_jax import train as T
 
     def run(r):
-        items = r.buffer.items  # read-only: out of the carry, as in ``T.run_updates``
-
-        def body(carry, k):
-            learner, rest = carry
-            buf = rest.replace(items=items)
-            learner, buf, m = T._update_once(st, r.hparams, 0.5, k, learner, buf)
-            return (learner, buf.replace(items=None)), m["loss"]
-
-        init = (r.learner, r.buffer.replace(items=None))
-        return jax.lax.scan(body, init, jax.random.split(r.key, n))
+        out, sums, _ = T.run_updates(st, r, jnp.int32(n), jnp.float32(0.5), r.key)
+        return out.learner, sums
 
     return run
 
@@ -249,7 +241,7 @@ def _percent(share: float | None) -> str:
 
 
 def _baseline(rows: list[dict], row: dict) -> dict:
-    """The 1-seed row of ``row``'s update schedule (else the first row of that schedule)."""
+    """The row with the fewest seeds (one, normally) of ``row``'s update schedule."""
     same = [r for r in rows if r.get("updates_per_iteration") == row.get("updates_per_iteration")]
     return min(same, key=lambda r: r["n_seeds"])
 

@@ -4,7 +4,7 @@ Run as ``python -m benchmarks.update_cost [--batch 8 16 32] [--forward-conv matm
 [--updates 20] [--reps 3]``. For each batch size and each convolution of the passes without
 gradient (``LearnerConfig.forward_conv``; one run, as ``make train``) it fills a replay of
 10,000 records with a short training chunk, then times ``--updates`` updates inside one
-compiled ``lax.scan`` (the trainer's own ``_update_once``: sample, double-Q target, Qatten mix,
+compiled loop (the trainer's own ``run_updates``: sample, double-Q target, Qatten mix,
 PER weights and priorities, Adam) and prints the fastest of ``--reps`` repetitions. All runs
 are one after the other in one process, so their ratios are what to quote on a shared machine.
 """
@@ -18,7 +18,7 @@ import time
 import jax
 
 import gridworld
-from benchmarks.train_bench import _modules, bench_config, updates_scan
+from benchmarks.train_bench import _modules, bench_config, updates_loop
 from qrainbow_jax import train as T
 
 
@@ -37,7 +37,7 @@ def update_ms(batch_size: int, n_updates: int, reps: int, forward_conv: str) -> 
     # the update reads its networks from the runner's learner spec, built by make_trainer
     st = T._Static(cfg, env, *_modules(tr, one), T._make_buffer(cfg))
 
-    run = jax.jit(updates_scan(st, n_updates)).lower(one).compile()
+    run = jax.jit(updates_loop(st, n_updates)).lower(one).compile()
     jax.block_until_ready(run(one))
     out = []
     for _ in range(reps):

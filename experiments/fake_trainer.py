@@ -75,7 +75,7 @@ class FakeTrainer:
         )
         return runner, hp
 
-    def _iteration(self, carry, _):
+    def _iteration(self, carry, _, active=True):
         runner, hp = carry
         key, k_x, k_d, k_e = jax.random.split(runner.key, 4)
         n, d = self.cfg.n_envs, self.cfg.dim
@@ -106,7 +106,7 @@ class FakeTrainer:
             "loss": loss,
             "nonfinite": ~jnp.isfinite(loss) | ~jnp.all(jnp.isfinite(params)),
         }
-        runner = Runner(
+        moved = Runner(
             key=key,
             params=params,
             buffer=buffer,
@@ -114,10 +114,17 @@ class FakeTrainer:
             iteration=runner.iteration + 1,
             decisions=runner.decisions + dec,
         )
-        return (runner, hp), metrics
+        # A run with its budget spent stands still, as the real trainer's does.
+        keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
+        idle = {k: jnp.zeros_like(v) for k, v in metrics.items()}
+        idle["decisions"] = runner.decisions
+        metrics = jax.tree.map(keep, metrics, idle)
+        return (jax.tree.map(keep, moved, runner), hp), metrics
 
     def run_chunk(self, state: tuple[Runner, Any], n_iterations: int):
-        return jax.lax.scan(self._iteration, state, None, length=n_iterations)
+        active = state[0].decisions < self.cfg.total_decisions
+        body = lambda carry, x: self._iteration(carry, x, active)  # noqa: E731
+        return jax.lax.scan(body, state, None, length=n_iterations)
 
     def evaluate(self, state: tuple[Runner, Any], key: jax.Array, n_episodes: int):
         runner, _ = state

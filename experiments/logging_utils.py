@@ -52,8 +52,12 @@ def summarise_chunk(
     totals: dict[str, np.ndarray],
     chunk: int,
     wall_s: float,
+    active: np.ndarray | None = None,
 ) -> list[list[dict[str, Any]]]:
     """[K][S] rows for one chunk; updates ``totals`` (decisions, episodes, iterations) in place.
+
+    ``active`` (bool [K, S], default all) marks the runs that still had budget at the chunk's
+    start; the others stood still through it and count no iterations.
 
     ``metrics`` holds [K, S, T] arrays (the trainer's ChunkMetrics): ``decisions``
     (cumulative), ``episodes`` (ended in the iteration), the SUMS over those episodes of
@@ -67,7 +71,8 @@ def summarise_chunk(
     n_iter = np.asarray(metrics["decisions"]).shape[-1]
     totals["decisions"] = cum
     totals["episodes"] = totals["episodes"] + eps
-    totals["iterations"] = totals["iterations"] + n_iter
+    ran = np.ones(cum.shape, bool) if active is None else np.asarray(active, bool)
+    totals["iterations"] = totals["iterations"] + n_iter * ran
     loss = np.asarray(metrics["loss"], np.float64)
     updated = np.asarray(metrics.get("n_updates", np.ones(loss.shape)), np.int64) > 0
     sums = {k: np.asarray(metrics[k], np.float64).sum(-1) for k in EPISODE_SUMS if k in metrics}

@@ -1,7 +1,8 @@
 """The host side of a training run: chunks, logs, evaluations, checkpoints, progress.
 
 :class:`TrainLoop` runs the compiled chunks of a :class:`experiments.program.Program` until
-every run has ``steps`` robot decisions, writing rows to ``metrics/*.jsonl`` and TensorBoard
+every run has ``steps`` robot decisions (a run that has them stands still in the chunks the
+others still need, and writes no rows for them), writing rows to ``metrics/*.jsonl`` and TensorBoard
 after each chunk, evaluating every ``eval_every`` chunks, and checkpointing every
 ``checkpoint_every`` chunks (and at the end) with the host counters and the metrics files'
 byte offsets, so that a resume truncates the logs back to the checkpoint and continues exactly.
@@ -119,11 +120,14 @@ class TrainLoop:
             chunk += 1
             train_wall += wall
             before = int(totals["decisions"].min())
-            rows = lu.summarise_chunk(metrics, totals, chunk, wall)
-            self._write_rows(rows)
+            # Runs that had their budget stood still through the chunk (the trainer's rule):
+            # they get no rows, so every run's logs are what it would write alone.
+            active = totals["decisions"] < steps
+            rows = lu.summarise_chunk(metrics, totals, chunk, wall, active)
+            self._write_rows(rows, active)
             self.log.flush()  # rows past the last checkpoint are cut back on resume
             if cfg["eval_every"] and chunk % cfg["eval_every"] == 0:
-                self._evaluate(runner, chunk, totals)
+                self._evaluate(runner, chunk, totals, active=active)
             self._hook(chunk, "logged")
             done = totals["decisions"].min() >= steps
             if chunk % cfg["checkpoint_every"] == 0 or done:
@@ -181,14 +185,19 @@ class TrainLoop:
         self._last_plain = now
         self.say(f"{lu.progress_line(rows, int(self.cfg['steps']))}, {rate}")
 
-    def _write_rows(self, rows) -> None:
+    def _write_rows(self, rows, active: np.ndarray) -> None:
         for k, row in enumerate(rows):
             for s, r in enumerate(row):
+                if not active[k, s]:
+                    continue
                 name = self.names[k][s]
                 self.log.append(f"metrics/{name}.jsonl", r)
                 self.tb.scalars(name, "train", r, r["decisions"])
 
-    def _evaluate(self, runner, chunk: int, totals, final: bool = False) -> dict[str, Any]:
+    def _evaluate(
+        self, runner, chunk: int, totals, final: bool = False, active: np.ndarray | None = None
+    ) -> dict[str, Any]:
+        """Evaluate every run; log rows only for those in ``active`` (default all)."""
         from experiments.program import FINAL_EVAL
 
         out = self.program.evaluate(
@@ -197,6 +206,8 @@ class TrainLoop:
         summary = lu.eval_summary(out, self.program.seeds, self.cfg["settings"])
         for r in summary["members"]:
             k, s = r["k"], self.program.seeds.index(r["seed"])
+            if active is not None and not active[k, s]:
+                continue
             row = {"chunk": chunk, "final": final, "decisions": int(totals["decisions"][k, s]), **r}
             if not final:
                 self.log.append("metrics/eval.jsonl", row)

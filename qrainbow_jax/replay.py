@@ -6,6 +6,7 @@ eagerly and return a frozen dataclass of pure functions over a ``flax.struct`` s
     buffer = make_prioritised_buffer(capacity=10_000, sample_batch_size=32, alpha=0.6)
     state = buffer.init(example_item)                  # one item, no leading axis
     state = buffer.add(state, items)                   # leading axis k <= capacity, wraps around
+    state = buffer.add(state, items, keep)             # keep: bool[]; False leaves state as is
     batch = buffer.sample(state, key, beta)            # Sample(items, indices, weights, probs)
     state = buffer.set_priorities(state, batch.indices, jnp.abs(td_error))
     ok = buffer.can_sample(state, min_size)
@@ -123,7 +124,7 @@ class UniformBuffer:
     """
 
     init: Callable[[Item], ReplayState]
-    add: Callable[[ReplayState, Item], ReplayState]
+    add: Callable[..., ReplayState]
     sample: Callable[..., Sample]
     set_priorities: Callable[[ReplayState, jax.Array, jax.Array], ReplayState]
     can_sample: Callable[..., jax.Array]
@@ -139,7 +140,7 @@ class PrioritisedBuffer:
     """
 
     init: Callable[[Item], PrioritisedReplayState]
-    add: Callable[[PrioritisedReplayState, Item], PrioritisedReplayState]
+    add: Callable[..., PrioritisedReplayState]
     sample: Callable[[PrioritisedReplayState, jax.Array, Any], Sample]
     set_priorities: Callable[[PrioritisedReplayState, jax.Array, jax.Array], PrioritisedReplayState]
     can_sample: Callable[..., jax.Array]
@@ -183,8 +184,14 @@ def _counters() -> tuple[jax.Array, jax.Array]:
     return jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
 
 
-def _write(state: ReplayState, batch: Item, capacity: int) -> tuple[Item, jax.Array, int]:
-    """Trace-time checks, then write ``batch`` at the write position (wrapping). Returns slots."""
+def _write(
+    state: ReplayState, batch: Item, capacity: int, keep: jax.Array | None
+) -> tuple[Item, jax.Array, int]:
+    """Trace-time checks, then write ``batch`` at the write position (wrapping). Returns slots.
+
+    With ``keep`` (``bool[]``) False the slots get their old contents back: only those ``k``
+    slots are read and written, never the whole store (a ``where`` over it would copy it).
+    """
     leaves = jax.tree.leaves(batch)
     if not leaves:
         raise ValueError("add: the item batch has no array leaves")
@@ -195,11 +202,17 @@ def _write(state: ReplayState, batch: Item, capacity: int) -> tuple[Item, jax.Ar
     chex.assert_trees_all_equal_dtypes(batch, state.items)
     jax.tree.map(lambda b, s: chex.assert_shape(b, (k, *s.shape[1:])), batch, state.items)
     slots = (state.write_index + jnp.arange(k, dtype=jnp.int32)) % capacity
+    if keep is not None:
+        old = _gather(state.items, slots)
+        batch = jax.tree.map(lambda b, o: jnp.where(keep, b, o), batch, old)
     items = jax.tree.map(lambda s, b: s.at[slots].set(b, unique_indices=True), state.items, batch)
     return items, slots, k
 
 
-def _advance(state: ReplayState, k: int, capacity: int) -> dict[str, jax.Array]:
+def _advance(
+    state: ReplayState, k: int, capacity: int, keep: jax.Array | None
+) -> dict[str, jax.Array]:
+    k = k if keep is None else jnp.where(keep, k, 0)
     return {
         "write_index": ((state.write_index + k) % capacity).astype(jnp.int32),
         "size": jnp.minimum(state.size + k, capacity).astype(jnp.int32),
@@ -244,9 +257,9 @@ def make_uniform_buffer(capacity: int, sample_batch_size: int) -> UniformBuffer:
     def init(example_item: Item) -> ReplayState:
         return ReplayState(_init_items(example_item, capacity), *_counters())
 
-    def add(state: ReplayState, items: Item) -> ReplayState:
-        new_items, _, k = _write(state, items, capacity)
-        return state.replace(items=new_items, **_advance(state, k, capacity))
+    def add(state: ReplayState, items: Item, keep: jax.Array | None = None) -> ReplayState:
+        new_items, _, k = _write(state, items, capacity, keep)
+        return state.replace(items=new_items, **_advance(state, k, capacity, keep))
 
     def sample(state: ReplayState, key: jax.Array, beta: Any = None) -> Sample:
         del beta
@@ -305,11 +318,15 @@ def make_prioritised_buffer(
             max_priority=jnp.ones((), jnp.float32),
         )
 
-    def add(state: PrioritisedReplayState, items: Item) -> PrioritisedReplayState:
-        new_items, slots, k = _write(state, items, capacity)
+    def add(
+        state: PrioritisedReplayState, items: Item, keep: jax.Array | None = None
+    ) -> PrioritisedReplayState:
+        new_items, slots, k = _write(state, items, capacity, keep)
         leaf = jnp.broadcast_to(state.max_priority, (k,))
-        tree = sum_tree.set_leaves(state.tree, slots, leaf, unique=True)
-        return state.replace(items=new_items, tree=tree, **_advance(state, k, capacity))
+        valid = None if keep is None else jnp.broadcast_to(keep, (k,))
+        tree = sum_tree.set_leaves(state.tree, slots, leaf, valid=valid, unique=True)
+        advanced = _advance(state, k, capacity, keep)
+        return state.replace(items=new_items, tree=tree, **advanced)
 
     def sample(state: PrioritisedReplayState, key: jax.Array, beta: Any) -> Sample:
         total = sum_tree.total(state.tree)

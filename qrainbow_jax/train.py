@@ -26,7 +26,8 @@ Public API (R = runs = seeds × settings, T = iterations of a chunk, E = n_envs,
     ``jax.jit(jax.vmap(jax.vmap(trainer.run_chunk ...)))`` over [K settings, S seeds]):
     ``init(key, hparams: TrainHyperParams) -> RunnerState``
     ``run_chunk(runner, n_iterations: int [static]) -> (runner, ChunkMetrics [T])``: one
-        ``lax.scan`` of T iterations; 2 chunks of n give exactly 1 chunk of 2n.
+        ``lax.scan`` of T iterations; 2 chunks of n give exactly 1 chunk of 2n (while
+        the run has budget left: a chunk started with none leaves the runner unchanged).
     ``evaluate(runner_or_agent_params, key, n_episodes: int [static]) -> EvalMetrics
         [n_episodes]`` (:mod:`qrainbow_jax.evaluation`; ε = ``cfg.eval_eps``; a RunnerState
         also sets the env's γ from its hparams).
@@ -37,7 +38,7 @@ Public API (R = runs = seeds × settings, T = iterations of a chunk, E = n_envs,
         checkpoint before the call);
     ``jit_evaluate(runner [R], keys [R], n_episodes=cfg.eval_episodes) -> EvalMetrics [R, E']``.
     ``default_hparams(**overrides)``; ``done(runner) -> bool``: decisions >= total_decisions
-    (the host loops chunks until every run is done).
+    (the host loops chunks until every run is done; a done run's chunks leave it unchanged).
 ``RunnerState`` (flax.struct): ``env_state`` [E], ``obs`` [E] (latest observation), ``held``
     f32[E, N, ...] (each agent's macro-observation at its last decision), ``actions`` i32[E, N],
     ``ep_return`` f32[E], ``learner`` (LearnerState), ``buffer`` (replay state), ``key``,
@@ -629,8 +630,17 @@ def _n_updates(st: _Static, r: RunnerState, new_decisions: jax.Array):
     return n, jnp.minimum(credit - n, cap)
 
 
-def iteration(st: _Static, env_params: Any, r: RunnerState, _=None):
-    """One training iteration (module docstring steps 1-5). Returns (runner, ChunkMetrics)."""
+def _where(keep: jax.Array, new: Any, old: Any) -> Any:
+    return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, old)
+
+
+def iteration(st: _Static, env_params: Any, r: RunnerState, _=None, active=True):
+    """One training iteration (module docstring steps 1-5). Returns (runner, ChunkMetrics).
+
+    ``active`` (``bool[]``) False leaves the runner as it is (the replay store is not copied)
+    and gives a metrics row with no decisions, episodes or updates.
+    """
+    active = jnp.asarray(active, bool)
     cfg = st.cfg
     key, k_step, k_update = jax.random.split(r.key, 3)
     eps, beta = schedules(cfg, r.hparams, r.decisions)
@@ -650,25 +660,27 @@ def iteration(st: _Static, env_params: Any, r: RunnerState, _=None):
         agent_rewards=lc.mixer.kind == "none" and lc.iql_reward == "agent",
         busy_obs=lc.busy_obs,
     )
-    buf = st.buffer.add(r.buffer, rollout.encode_record(recs, cfg.storage))
-    ended = term | trunc
+    buf = st.buffer.add(r.buffer, rollout.encode_record(recs, cfg.storage), active)
+    ended = (term | trunc) & active
     ep_return = r.ep_return + info["team_reward"].astype(jnp.float32)
     stats = rollout.episode_stats(ended, ep_return, info)
-    new_dec = jnp.sum(r.obs.decide, dtype=jnp.int32)
-    r = r.replace(
+    new_dec = jnp.where(active, jnp.sum(r.obs.decide, dtype=jnp.int32), 0)
+    moved = r.replace(
         env_state=env_state,
         obs=obs,
         held=rollout.update_held(recs.next_obs, obs.local, obs.decide),
         actions=actions,
         ep_return=jnp.where(ended, 0.0, ep_return),
-        buffer=buf,
         key=key,
     )
+    bare = lambda x: x.replace(buffer=None, learner=None)  # noqa: E731
+    r = _where(active, bare(moved), bare(r)).replace(buffer=buf, learner=r.learner)
     n, credit = _n_updates(st, r, new_dec)
+    n, credit = jnp.where(active, n, 0), jnp.where(active, credit, r.update_credit)
     r, sums, bad = run_updates(st, r, n, beta, k_update)
     means = sums / jnp.maximum(n, 1).astype(jnp.float32)
     r = r.replace(
-        iteration=r.iteration + 1,
+        iteration=r.iteration + active.astype(jnp.int32),
         decisions=r.decisions + new_dec,
         update_credit=credit,
         episodes=r.episodes + jnp.sum(ended, dtype=jnp.int32),
@@ -698,8 +710,14 @@ def iteration(st: _Static, env_params: Any, r: RunnerState, _=None):
 
 
 def run_chunk(st: _Static, env_params: Any, r: RunnerState, n_iterations: int):
-    """``n_iterations`` iterations in one ``lax.scan``. Returns (runner, ChunkMetrics [T])."""
-    body = lambda carry, x: iteration(st, env_params, carry, x)  # noqa: E731
+    """``n_iterations`` iterations in one ``lax.scan``. Returns (runner, ChunkMetrics [T]).
+
+    A run that starts the chunk with its budget spent (``decisions >= total_decisions``) stays
+    as it is through the chunk, with rows of no decisions: under a vmap every run stops after
+    the chunk in which it reaches its budget, as it would alone, however long the others go on.
+    """
+    active = r.decisions < st.cfg.total_decisions
+    body = lambda carry, x: iteration(st, env_params, carry, x, active)  # noqa: E731
     return jax.lax.scan(body, r, None, length=n_iterations)
 
 

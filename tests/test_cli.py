@@ -146,6 +146,40 @@ def test_run_writes_the_run_directory(fake_run):
     assert json.loads((root / "status.json").read_text())["state"] == "finished"
 
 
+def _rows(path: Path) -> list[dict]:
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "steps_per_s")} for r in rows]
+
+
+def test_each_seed_stops_at_its_own_budget(tmp_path):
+    """Seeds in one program write what each writes alone: no rows, evaluations or decisions
+    past the chunk in which it reaches --steps, however long the slower seed goes on."""
+    base = ["--chunk", "1", "--eval-every", "2", "--eval-episodes", "3", "--no-progress"]
+    base += ["--steps", "60", "--baseline-episodes", "0"]  # seeds 0-2 need 10, 11, 11 chunks
+    both = tmp_path / "both"
+    assert cli.main([*base, "--seeds", "3", "--out", str(both)], backend=fake_trainer) == 0
+    final = json.loads((both / "final_eval.json").read_text())
+    evals = _rows(both / "metrics" / "eval.jsonl")
+    for seed in range(3):
+        alone = tmp_path / f"seed{seed}"
+        argv = [*base, "--seeds", "1", "--seed", str(seed), "--out", str(alone)]
+        assert cli.main(argv, backend=fake_trainer) == 0
+        mine, its = (_rows(d / "metrics" / f"seed{seed}.jsonl") for d in (both, alone))
+        assert [r["decisions"] for r in mine] == [r["decisions"] for r in its]
+        assert mine[-1]["decisions"] >= 60 > mine[-2]["decisions"]
+        for a, b in zip(mine, its, strict=True):
+            assert a.keys() == b.keys()
+            for key, v in a.items():
+                assert v == (b[key] if v is None else pytest.approx(b[key], rel=1e-5)), key
+        solo_evals = _rows(alone / "metrics" / "eval.jsonl")
+        assert [e["chunk"] for e in evals if e["seed"] == seed] == [e["chunk"] for e in solo_evals]
+        solo = json.loads((alone / "final_eval.json").read_text())
+        assert final["decisions"][0][seed] == solo["decisions"][0][0]
+        assert final["members"][seed] == pytest.approx(solo["members"][0], rel=1e-5)
+    chunks = {len(_rows(both / "metrics" / f"seed{s}.jsonl")) for s in range(3)}
+    assert len(chunks) > 1, "the seeds should have needed different numbers of chunks"
+
+
 def test_progress_lines_without_a_terminal(tmp_path, capsys, monkeypatch):
     """Without a tty (a log file) the run still reports decisions and training episodes."""
     from experiments import loop

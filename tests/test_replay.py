@@ -336,6 +336,23 @@ def test_wraparound_size_and_can_sample(make):
 
 
 @pytest.mark.parametrize("make", ["prioritised", "uniform"])
+def test_add_with_keep_false_changes_nothing(make):
+    """``add(state, items, keep)``: True is a plain add; False (also traced, under a vmap over
+    runs) leaves items, counters, tree and running max as they were, also after wrapping."""
+    buf = _per(5, 4) if make == "prioritised" else _uniform(5, 4)
+    state = _filled(buf, 4)
+    if make == "prioritised":
+        state = buf.set_priorities(state, jnp.arange(4), jnp.asarray([0.5, 3.0, 1.0, 2.0]))
+    batch = _batch(10, 3)  # wraps: slots 4, 0, 1
+    chex.assert_trees_all_equal(buf.add(state, batch, jnp.bool_(True)), buf.add(state, batch))
+    chex.assert_trees_all_equal(buf.add(state, batch, jnp.bool_(False)), state)
+    both = jax.vmap(buf.add, in_axes=(None, None, 0))(state, batch, jnp.asarray([False, True]))
+    chex.assert_trees_all_equal(jax.tree.map(lambda x: x[0], both), state)
+    chex.assert_trees_all_equal(jax.tree.map(lambda x: x[1], both), buf.add(state, batch))
+    assert int(both.size[1]) == 5 and int(both.write_index[1]) == 2
+
+
+@pytest.mark.parametrize("make", ["prioritised", "uniform"])
 def test_only_filled_slots_sampled_and_items_match_indices(make):
     args = (16, 256)
     buf = _per(*args) if make == "prioritised" else _uniform(*args)

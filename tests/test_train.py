@@ -358,6 +358,41 @@ def test_vmapped_settings_equal_sequential_runs(trainer, single_runs):
     assert not np.allclose(both.loss[0], both.loss[1]), "two lrs should train differently"
 
 
+def test_a_run_that_has_its_budget_stands_still_while_the_others_go_on(trainer):
+    """Two seeds in one program with a budget that one of them reaches in the first chunk:
+    in the second chunk that run stays exactly as it was (replay, learner, key, counters)
+    with idle metrics rows, and the other one goes on as if it were alone."""
+    keys, hps = T.make_runs(jax.random.key(4), settings(trainer, 1e-3), 2)  # 47 and 53
+    first = trainer.jit_run_chunk(trainer.jit_init(keys, hps), 3 * CHUNK)[1]
+    dec = np.asarray(first.decisions[:, -1])
+    assert dec[0] != dec[1], "pick seeds whose decisions differ after a chunk"
+    fast, slow = int(np.argmax(dec)), int(np.argmin(dec))
+    cfg = dataclasses.replace(trainer.cfg, total_decisions=int(dec.min()) + 1)
+    team, mixer = T.build_networks(cfg.learner, ENV.robot_types, ENV.n_action_channels)
+    tr = T.make_trainer(cfg, ENV, ENV.default_params, team, mixer)
+
+    runner, m1 = tr.jit_run_chunk(tr.jit_init(keys, hps), 3 * CHUNK)
+    np.testing.assert_array_equal(m1.decisions, first.decisions)  # both began with budget
+    after_one = jax.tree.map(lambda x: x[fast], runner)  # a copy: the runner is donated
+    runner, m2 = tr.jit_run_chunk(runner, 3 * CHUNK)
+    leaves_equal(jax.tree.map(lambda x: x[fast], runner), after_one)
+    assert (np.asarray(m2.decisions[fast]) == dec[fast]).all()
+    for name in ("n_updates", "episodes", "cubes", "collisions", "ret", "loss"):
+        assert not np.asarray(getattr(m2, name)[fast]).any(), name
+    assert not np.asarray(m2.nonfinite).any()
+    assert int(m2.decisions[slow, -1]) > dec[slow] and int(m2.n_updates[slow].sum()) > 0
+
+    pick = lambda x: x[slow : slow + 1]  # noqa: E731
+    alone = tr.jit_init(pick(keys), jax.tree.map(pick, hps))
+    alone, a1 = tr.jit_run_chunk(alone, 3 * CHUNK)
+    alone, a2 = tr.jit_run_chunk(alone, 3 * CHUNK)
+    for mine, its in ((m1, a1), (m2, a2)):
+        np.testing.assert_array_equal(mine.decisions[slow], its.decisions[0])
+        np.testing.assert_array_equal(mine.updates[slow], its.updates[0])
+        np.testing.assert_allclose(mine.loss[slow], its.loss[0], rtol=1e-5, atol=1e-6)
+    assert bool(tr.done(runner)[fast]) and bool(tr.done(runner)[slow])
+
+
 def test_updates_per_iteration_gives_every_run_the_same_count():
     """A fixed per-iteration schedule: floor((t+1)u) - floor(tu) updates at iteration t from
     the learning start, equal across vmapped seeds, and the vmapped runs equal single ones."""

@@ -118,6 +118,11 @@ def _measure(
             st0 = _steal_jiffies()
             (r, metrics), dt, cpu = _timed(tr.jit_run_chunk, r, chunk)
             st1 = _steal_jiffies()
+            if np.asarray(tr.done(r)).any():  # a finished run stands still: no longer timed
+                raise SystemExit(
+                    f"a run reached total_decisions={tr.cfg.total_decisions} during the "
+                    "benchmark; use fewer --reps or a smaller --chunk"
+                )
             runners[i] = r
             rec = log[i]
             rec["s"].append(dt)

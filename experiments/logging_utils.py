@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -203,7 +204,8 @@ def t_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     values = np.asarray(values, np.float64)
     n = np.sum(np.isfinite(values), axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # columns with < 2 finite values
         mean = np.nanmean(np.where(n > 0, values, 0.0), axis=0)
         mean = np.where(n > 0, mean, np.nan)
         sd = np.nanstd(values, axis=0, ddof=1) if values.shape[0] > 1 else np.zeros_like(mean)
@@ -274,17 +276,19 @@ def _curve_data(name, k, members, evals):
         rows = [r for r in evals if r.get("k", 0) == k]
         seeds = sorted({r["seed"] for r in rows})
         per = [[r for r in rows if r["seed"] == s] for s in seeds]
-        n = min((len(p) for p in per), default=0)
-        if n == 0:
-            return None, None
-        xs = np.array([[r["decisions"] for r in p[:n]] for p in per], np.float64)
-        ys = np.array([[_nan(r.get(f"{metric}_mean")) for r in p[:n]] for p in per], np.float64)
-        return xs, ys
-    n = min((len(m) for m in members), default=0)
+        return _padded(per, lambda r: r["decisions"], lambda r: _nan(r.get(f"{metric}_mean")))
+    return _padded(members, lambda r: r["decisions"], lambda r: _nan(r.get(name)))
+
+
+def _padded(members, x_of, y_of):
+    """[members, longest] arrays of x and y; a member that stopped sooner (its own budget)
+    is padded with NaN, so the tail is the mean of the members still running."""
+    n = max((len(m) for m in members), default=0)
     if n == 0:
         return None, None
-    xs = np.array([[r["decisions"] for r in m[:n]] for m in members], np.float64)
-    ys = np.array([[_nan(r.get(name)) for r in m[:n]] for m in members], np.float64)
+    pad = lambda vals: vals + [np.nan] * (n - len(vals))  # noqa: E731
+    xs = np.array([pad([float(x_of(r)) for r in m]) for m in members], np.float64)
+    ys = np.array([pad([y_of(r) for r in m]) for m in members], np.float64)
     return xs, ys
 
 

@@ -243,3 +243,20 @@ def test_evaluate_cli(fake_run, tmp_path, capsys):
     assert evaluate.main([str(root)], backend=fake_trainer) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert evaluate.main([str(root), "--overwrite"], backend=fake_trainer) == 0
+
+
+def test_curves_keep_the_tail_of_runs_that_went_on():
+    """Seeds that stop at different chunks: the curve runs to the longest one, and past the
+    shorter one's end it is the mean (no band) of the seeds still running."""
+    import numpy as np
+
+    from experiments import logging_utils as lu
+
+    longer = [{"decisions": d, "return": v} for d, v in ((10, 1.0), (20, 2.0), (30, 5.0))]
+    shorter = [{"decisions": d, "return": v} for d, v in ((12, 3.0), (24, None))]
+    xs, ys = lu._curve_data("return", 0, [longer, shorter], [])
+    assert xs.shape == ys.shape == (2, 3)
+    np.testing.assert_array_equal(np.nanmean(xs, axis=0), [11.0, 22.0, 30.0])
+    mean, lo, hi = lu.t_interval(ys)
+    np.testing.assert_array_equal(mean, [2.0, 2.0, 5.0])
+    assert lo[0] < 2.0 < hi[0] and lo[1] == hi[1] == 2.0 and lo[2] == hi[2] == 5.0

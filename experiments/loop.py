@@ -2,8 +2,8 @@
 
 :class:`TrainLoop` runs the compiled chunks of a :class:`experiments.program.Program` until
 every run has ``steps`` robot decisions (a run that has them stands still in the chunks the
-others still need, and writes no rows for them), writing rows to ``metrics/*.jsonl`` and TensorBoard
-after each chunk, evaluating every ``eval_every`` chunks, and checkpointing every
+others still need, and writes no rows for them), writing rows to ``metrics/*.jsonl`` and
+TensorBoard after each chunk, evaluating every ``eval_every`` chunks, and checkpointing every
 ``checkpoint_every`` chunks (and at the end) with the host counters and the metrics files'
 byte offsets, so that a resume truncates the logs back to the checkpoint and continues exactly.
 A chunk whose loss went NaN/inf is neither logged nor saved: the run stops with exit code 3.

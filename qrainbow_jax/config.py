@@ -85,6 +85,7 @@ class NetworkConfig:
     obs_agent_id: bool = True
     dueling_mean_over: str = "all"
     noisy_sigma0: float = 0.5
+    pixel_hidden: int = 0
 
     def __post_init__(self) -> None:
         n = "NetworkConfig"
@@ -102,6 +103,7 @@ class NetworkConfig:
         _bool(n, "obs_agent_id", self.obs_agent_id)
         _choice(n, "dueling_mean_over", self.dueling_mean_over, DUELING_MEAN)
         _range(n, "noisy_sigma0", self.noisy_sigma0, 0.0)
+        _range(n, "pixel_hidden", self.pixel_hidden, 0, integer=True)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,12 +11,13 @@ Public API
     ``__call__(h: f32[..., F], deterministic=True) -> q``, q f32[..., A] (n_quantiles None) or
     f32[..., A, K]. V = Dense(h) and A = Dense(h) (linear layers, algo-spec §2.1).
 ``MapQHead(n_action_channels, dueling=True, noisy=False, sigma0=0.5, n_quantiles=None, block=1)``
-    ``__call__(pix: f32[..., s, s, Cf], pooled: f32[..., F], deterministic=True) -> q``,
+    ``__call__(pix: f32[..., s, s, Cf], pooled: f32[..., F], deterministic=True, fine=None) -> q``,
     S = block·s; q f32[..., C·S·S] or f32[..., C·S·S, K], row-major: a = c·S·S + i·S + j.
     A = (noisy) 1×1 conv on ``pix`` with block²·C·K outputs, rearranged depth-to-space (pixel
     shuffle: output pixel (i, j) reads sub-position (i mod block, j mod block) of coarse cell
     (i // block, j // block)); V = MLP F → F → K on ``pooled`` (spec §2.1: V from pooled trunk
-    features, the per-pixel map as A).
+    features, the per-pixel map as A). ``fine`` (f32[..., C·S·S, K], optional) is a
+    full-resolution term added to A before the dueling combination (``QMapNet.pixel_hidden``).
 
 Both heads ``sow`` V (f32[..., K]) and A (f32[..., A, K]) into the 'intermediates' collection as
 'V' and 'A' when dueling is on (K = 1 when n_quantiles is None), for tests/diagnostics.
@@ -108,11 +109,22 @@ class MapQHead(nn.Module):
     block: int = 1
 
     @nn.compact
-    def __call__(self, pix: jax.Array, pooled: jax.Array, deterministic: bool = True) -> jax.Array:
-        """pix: f32[..., s, s, Cf], pooled: f32[..., F] -> q f32[..., C·S·S(, K)], S = block·s."""
+    def __call__(
+        self,
+        pix: jax.Array,
+        pooled: jax.Array,
+        deterministic: bool = True,
+        fine: jax.Array | None = None,
+    ) -> jax.Array:
+        """pix: f32[..., s, s, Cf], pooled: f32[..., F] -> q f32[..., C·S·S(, K)], S = block·s.
+
+        ``fine`` (optional, f32[..., C·S·S, K]) is added to A before the dueling combination.
+        """
         k, c, bl = _n_k(self.n_quantiles), self.n_action_channels, self.block
         a = HeadDense(bl * bl * c * k, self.noisy, self.sigma0, name="advantage")
         a = depth_to_space(a(pix, deterministic), bl, c, k)
+        if fine is not None:
+            a = a + fine
         v = None
         if self.dueling:
             hid = HeadDense(pooled.shape[-1], self.noisy, self.sigma0, name="value_hidden")

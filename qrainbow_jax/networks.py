@@ -3,11 +3,14 @@
 Public API (shapes: ``...`` = any leading batch axes; K = n_quantiles when set)
 -----------------------------------------------------------------------------
 ``QMapNet(n_action_channels=1, width=32, block=4, dueling=True, noisy=False, sigma0=0.5,
-          n_quantiles=None)``
+          n_quantiles=None, pixel_hidden=0)``
     ``__call__(obs: f32[..., S, S, C], deterministic=True) -> (q, features)``
     q f32[..., A] (or f32[..., A, K]) with A = n_action_channels·S·S, row-major
     a = c·S·S + i·S + j; features f32[..., width] (pooled trunk, the Qatten keys).
-    S must be divisible by ``block`` = 4 (24 by default; 48 works).
+    S must be divisible by ``block`` = 4 (24 by default; 48 works). ``pixel_hidden`` > 0 adds
+    a ``PixelPath`` (full-resolution per-pixel term of A; ``network.pixel_hidden``).
+``PixelPath(n_action_channels, hidden, k=1)``
+    ``__call__(obs: f32[..., S, S, C], features: f32[..., F]) -> f32[..., C_a·S·S, k]``
 ``MLPAgent(n_actions, hidden_dim=64, dueling=True, noisy=False, sigma0=0.5, n_quantiles=None)``
     ``__call__(x: f32[..., I], deterministic=True) -> (q f32[..., A(, K)], features f32[..., 64])``
 ``GRUAgent(n_actions, hidden_dim=64, ...same options...)``   (``recurrent = True``)
@@ -178,6 +181,7 @@ class QMapNet(nn.Module):
     sigma0: float = 0.5
     n_quantiles: int | None = None
     conv_impl: str = "matmul"  # MatmulConv.impl: "xla" for passes that take no gradient
+    pixel_hidden: int = 0  # > 0: add the full-resolution per-pixel path (module docstring)
 
     @nn.compact
     def __call__(self, obs: jax.Array, deterministic: bool = True):
@@ -193,6 +197,11 @@ class QMapNet(nn.Module):
         x = nn.relu(conv(w, (3, 3), name="conv2")(x))
         features = jnp.mean(x, axis=(-3, -2))
         u = nn.relu(nn.Dense(w, name="decode")(x) + skip)
+        fine = None
+        if self.pixel_hidden:
+            k = 1 if self.n_quantiles is None else int(self.n_quantiles)
+            pixel = PixelPath(self.n_action_channels, self.pixel_hidden, k, name="pixel")
+            fine = pixel(obs, features)
         head = MapQHead(
             self.n_action_channels,
             self.dueling,
@@ -202,7 +211,32 @@ class QMapNet(nn.Module):
             block=bl,
             name="head",
         )
-        return head(u, features, deterministic), features
+        return head(u, features, deterministic, fine), features
+
+
+class PixelPath(nn.Module):
+    """Full-resolution per-pixel term of ``QMapNet``'s advantage map (``pixel_hidden`` > 0).
+
+    Hidden = ReLU(W_o · obs[i, j] + W_f · features): what lies on the chosen pixel itself (a
+    cube, the receptacle distance there), gated by the map's pooled context (carrying or not).
+    The pixel-shuffle head alone passes all 16 pixels of a 4 × 4 cell through ``width`` coarse
+    features.
+    """
+
+    n_action_channels: int
+    hidden: int
+    k: int = 1
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, features: jax.Array) -> jax.Array:
+        """obs f32[..., S, S, C], features f32[..., F] -> f32[..., C_a·S·S, k] (row-major a)."""
+        c, k = self.n_action_channels, self.k
+        ctx = nn.Dense(self.hidden, name="context")(features)[..., None, None, :]
+        hid = nn.relu(nn.Dense(self.hidden, use_bias=False, name="obs")(obs) + ctx)
+        out = nn.Dense(c * k, name="out")(hid)  # [..., S, S, C_a·k]
+        lead, s1, s2 = out.shape[:-3], out.shape[-3], out.shape[-2]
+        out = jnp.moveaxis(out.reshape(*lead, s1, s2, c, k), -2, -4)  # [..., C_a, S, S, k]
+        return out.reshape(*lead, c * s1 * s2, k)
 
 
 def _vector_head(module) -> VectorQHead:

@@ -330,6 +330,7 @@ def build_networks(
             noisy=cfg.noisy,
             sigma0=net.noisy_sigma0,
             n_quantiles=cfg.n_quantiles if cfg.distributional == "qr" else None,
+            pixel_hidden=net.pixel_hidden,
         )
         for t in kinds
     )

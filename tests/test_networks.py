@@ -14,6 +14,7 @@ from qrainbow_jax.networks import (
     GRUAgent,
     MatmulConv,
     MLPAgent,
+    PixelPath,
     QMapNet,
     StateEncoder,
     agent_inputs,
@@ -74,6 +75,36 @@ def test_qmapnet_param_count_independent_of_size_and_bad_size_rejected():
     assert count((24, 24, 5)) == count((48, 48, 5)) == 26881
     with pytest.raises(ValueError, match="divisible"):
         _shapes(net, jnp.zeros((26, 26, 5)))
+
+
+@pytest.mark.parametrize("n_quantiles", [None, 3])
+def test_pixel_path_writes_each_pixel_into_its_own_actions(n_quantiles):
+    """Changing obs[i, j] moves exactly the actions c·S·S + i·S + j, every channel c."""
+    s, c = 8, 2
+    k = 1 if n_quantiles is None else n_quantiles
+    path = PixelPath(c, hidden=6, k=k)
+    obs, feats = jax.random.uniform(KEY, (s, s, 5)), jnp.ones(8)
+    params = path.init(KEY, obs, feats)
+    i, j = 5, 2
+    delta = np.asarray(
+        path.apply(params, obs.at[i, j].add(3.0), feats) - path.apply(params, obs, feats)
+    )
+    assert delta.shape == (c * s * s, k)
+    changed = set(np.flatnonzero(np.abs(delta).sum(axis=-1) > 0))
+    assert changed == {ch * s * s + i * s + j for ch in range(c)}
+
+
+def test_pixel_path_changes_q_and_is_off_by_default():
+    obs = jax.random.uniform(KEY, (2, 24, 24, 5))
+    plain, fine = QMapNet(2), QMapNet(2, pixel_hidden=16)
+    count = lambda n: sum(x.size for x in jax.tree.leaves(n.init(KEY, obs)))  # noqa: E731
+    assert count(plain) == 26881 and count(fine) == 26881 + 5 * 16 + 32 * 16 + 16 + 16 * 2 + 2
+    params = fine.init(KEY, obs)
+    q_with, _ = fine.apply(params, obs)
+    trunk = {"params": {k: v for k, v in params["params"].items() if k != "pixel"}}
+    q_without, _ = plain.apply(trunk, obs)
+    assert q_with.shape == q_without.shape == (2, 2 * 24 * 24)
+    assert not np.allclose(q_with, q_without)
 
 
 def test_depth_to_space_layout_matches_row_major_action_index():

@@ -25,6 +25,7 @@ TARGET_UPDATES = ("hard", "soft")
 IS_NORMS = ("batch", "buffer")
 BUSY_OBS = ("held", "current")
 IQL_REWARDS = ("team", "agent")
+IQL_TRANSITIONS = ("joint", "own")
 HEAD_INITS = ("sum", "plain")
 FORWARD_CONVS = ("auto", "matmul", "xla")
 DUELING_MEAN = ("all", "available")
@@ -197,6 +198,11 @@ class LearnerConfig:
     busy_obs: str = "held"
     bootstrap_on_truncation: bool = False
     iql_reward: str = "team"
+    # IQL only: "joint" regresses every agent on every joint record (busy agents on their held
+    # observation and action); "own" only the agents whose macro-action ends in the record,
+    # each on its own accumulated reward: one transition per robot macro-action, as the
+    # Spatial Intention Maps baseline learns (needs iql_reward="agent", 1-step, busy_obs held)
+    iql_transitions: str = "joint"
     # loss and optimiser
     loss: str = "mse"
     huber_delta: float = 1.0
@@ -231,6 +237,20 @@ class LearnerConfig:
         _choice(n, "busy_obs", self.busy_obs, BUSY_OBS)
         _choice(n, "forward_conv", self.forward_conv, FORWARD_CONVS)
         _choice(n, "iql_reward", self.iql_reward, IQL_REWARDS)
+        _choice(n, "iql_transitions", self.iql_transitions, IQL_TRANSITIONS)
+        if self.iql_transitions == "own":
+            needs = {
+                "mixer.kind": (self.mixer.kind, "none"),
+                "iql_reward": (self.iql_reward, "agent"),
+                "multistep": (self.multistep, "none"),
+                "busy_obs": (self.busy_obs, "held"),
+                "async_macro": (self.async_macro, True),
+            }
+            for field, (value, want) in needs.items():
+                if value != want:
+                    raise ValueError(
+                        f"{n}.iql_transitions='own' needs {field}={want!r}, got {value!r}"
+                    )
         _choice(n, "loss", self.loss, LOSSES)
         _range(n, "huber_delta", self.huber_delta, 0.0, lo_open=True)
         _range(n, "grad_clip", self.grad_clip, 0.0, lo_open=True)
@@ -319,6 +339,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "gamma": 0.85,
         "target_period": 1000,
         "iql_reward": "agent",
+        "iql_transitions": "own",
     },
 }
 PRESETS = tuple(_PRESETS)

@@ -299,6 +299,20 @@ def _split_window(batch: MacTransition, cfg: LearnerConfig, gamma: jax.Array, n_
     return rec, boot, g, factor, valid[:, 0].astype(jnp.float32)
 
 
+def _iql_agent_mean(x: jax.Array, rec: MacTransition, cfg: LearnerConfig) -> jax.Array:
+    """f32[B, N] per-agent TD terms of IQL records -> f32[B].
+
+    "joint": the mean over every agent. "own": the mean over the agents whose macro-action ends
+    in the record (``done_next``; at least one does in every record), so that each robot
+    macro-action is one transition: from the observation it decided on (held) to the one it
+    decides on next, with the reward it collected on the way (``rc_agents``).
+    """
+    if cfg.iql_transitions == "joint":
+        return x.mean(axis=1)
+    w = rec.done_next.astype(jnp.float32)
+    return (x * w).sum(axis=1) / jnp.maximum(w.sum(axis=1), 1.0)
+
+
 def _agent_rewards(rec: MacTransition, cfg: LearnerConfig, n_agents: int) -> jax.Array | None:
     if _is_mixed(cfg) or cfg.iql_reward == "team":
         return None
@@ -373,9 +387,9 @@ def loss_fn(
         y = jax.lax.stop_gradient(gg + fac * q_next_sel)  # [B, N(, K)]
         flat = lambda x: x.reshape(bsz * n_agents, *x.shape[2:])  # noqa: E731
         li, ai, di = _item_losses(flat(q_sel), flat(y), cfg)
-        per_item = li.reshape(bsz, n_agents).mean(axis=1)
-        td_abs = ai.reshape(bsz, n_agents).mean(axis=1)
-        delta = di.reshape(bsz, n_agents).mean(axis=1)
+        per_item, td_abs, delta = (
+            _iql_agent_mean(x.reshape(bsz, n_agents), rec, cfg) for x in (li, ai, di)
+        )
         pred = _means(q_sel, cfg).sum(axis=1)
         reg = jnp.zeros((bsz,), jnp.float32)
 

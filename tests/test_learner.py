@@ -462,6 +462,47 @@ def test_iql_per_agent_rewards_and_loss():
     assert target_of(own, b) == pytest.approx((1.0 + 2.0) / 2 + 0.5 * (1.0 + 4.0) / 2)
 
 
+def _td_loss(ls, batch):
+    hp = HyperParams.from_config(ls.spec.cfg)
+    keys = (jax.random.key(1), jax.random.key(2))
+    w = jnp.ones(batch.rc.shape[:1])
+    return float(loss_fn(ls.params, ls.target_params, batch, w, keys, hp, ls.spec)[1]["td_loss"])
+
+
+def test_iql_own_transitions_train_only_the_agents_whose_action_ends():
+    """A busy agent (done_next False) adds nothing under "own": the loss is that of the record
+    with the finishing agent alone; under "joint" the busy agent's held target counts."""
+    table = np.arange(12, dtype=np.float32).reshape(6, 2) / 4.0
+    kw = dict(gamma=0.5, iql_reward="agent")
+    own_cfg = preset("iql", iql_transitions="own", **kw)
+    joint_cfg = preset("iql", **kw)
+    both = record([0, 1], [2, 1], [1, 0], 6, 2, rc_agents=[1.5, 0.0], done_next=[True, False])
+    busy_changed = both.replace(
+        rc_agents=both.rc_agents.at[0, 1].set(-7.0), obs=both.obs.at[0, 1].set(onehot(4, 6))
+    )
+    alone = record([0], [2], [1], 6, 2, rc_agents=[1.5], done_next=[True])
+    own = tabular(own_cfg, table, both)
+    solo = _td_loss(tabular(own_cfg, table, alone), alone)
+    assert _td_loss(own, both) == pytest.approx(solo)
+    assert _td_loss(own, busy_changed) == pytest.approx(solo)
+    joint = tabular(joint_cfg, table, both)
+    assert _td_loss(joint, both) != pytest.approx(_td_loss(joint, busy_changed))
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"mixer__kind": "vdn"},
+        {"iql_reward": "team"},
+        {"multistep": "nstep"},
+        {"busy_obs": "current"},
+    ],
+)
+def test_iql_own_transitions_reject_settings_they_do_not_define(bad):
+    with pytest.raises(ValueError, match="iql_transitions='own' needs"):
+        preset("iql_sim", **bad)
+
+
 @pytest.mark.slow  # ~14 s cold; quantile mixing is an extension, not part of Qrainbow
 def test_distributional_qr():
     """θ_tot = c + Σ k_i θ_i; loss 0 when the target distribution equals the prediction."""

@@ -86,6 +86,7 @@ def test_presets():
         "per_decision",
         0.85,
     )
+    assert (sim.iql_reward, sim.iql_transitions) == ("agent", "own")
     smac = preset("qrainbow", task="smac")
     assert not smac.async_macro and smac.optimiser == "adam" and smac.lr == 1e-3
     assert smac.gamma == 0.99 and smac.grad_clip == 10.0 and smac.network.agent == "gru"

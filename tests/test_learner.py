@@ -84,13 +84,18 @@ def vdn_cfg(**kw):
     return preset("qrainbow", **base)
 
 
-def target_of(ls, batch):
+def loss_aux(ls, batch, name):
+    """``loss_fn``'s aux value ``name`` for ``batch`` with unit importance weights."""
     hp = HyperParams.from_config(ls.spec.cfg)
     keys = (jax.random.key(1), jax.random.key(2))
     _, aux = loss_fn(
         ls.params, ls.target_params, batch, jnp.ones(batch.rc.shape[:1]), keys, hp, ls.spec
     )
-    return float(aux["target"])
+    return float(aux[name])
+
+
+def target_of(ls, batch):
+    return loss_aux(ls, batch, "target")
 
 
 def tabular(cfg, table, example, n_quantiles=None):
@@ -463,10 +468,7 @@ def test_iql_per_agent_rewards_and_loss():
 
 
 def _td_loss(ls, batch):
-    hp = HyperParams.from_config(ls.spec.cfg)
-    keys = (jax.random.key(1), jax.random.key(2))
-    w = jnp.ones(batch.rc.shape[:1])
-    return float(loss_fn(ls.params, ls.target_params, batch, w, keys, hp, ls.spec)[1]["td_loss"])
+    return loss_aux(ls, batch, "td_loss")
 
 
 def test_iql_own_transitions_train_only_the_agents_whose_action_ends():

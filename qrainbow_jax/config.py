@@ -201,7 +201,8 @@ class LearnerConfig:
     # IQL only: "joint" regresses every agent on every joint record (busy agents on their held
     # observation and action); "own" only the agents whose macro-action ends in the record,
     # each on its own accumulated reward: one transition per robot macro-action, as the
-    # Spatial Intention Maps baseline learns (needs iql_reward="agent", 1-step, busy_obs held)
+    # Spatial Intention Maps baseline learns (needs iql_reward="agent", 1-step, busy_obs held,
+    # discount_mode="per_decision": γ once per robot macro-action, not per record's duration)
     iql_transitions: str = "joint"
     # loss and optimiser
     loss: str = "mse"
@@ -245,6 +246,8 @@ class LearnerConfig:
                 "multistep": (self.multistep, "none"),
                 "busy_obs": (self.busy_obs, "held"),
                 "async_macro": (self.async_macro, True),
+                # its bootstrap is one robot macro-action away, which a record's duration is not
+                "discount_mode": (self.discount_mode, "per_decision"),
             }
             for field, (value, want) in needs.items():
                 if value != want:

@@ -475,7 +475,7 @@ def test_iql_own_transitions_train_only_the_agents_whose_action_ends():
     """A busy agent (done_next False) adds nothing under "own": the loss is that of the record
     with the finishing agent alone; under "joint" the busy agent's held target counts."""
     table = np.arange(12, dtype=np.float32).reshape(6, 2) / 4.0
-    kw = dict(gamma=0.5, iql_reward="agent")
+    kw = dict(gamma=0.5, iql_reward="agent", discount_mode="per_decision")
     own_cfg = preset("iql", iql_transitions="own", **kw)
     joint_cfg = preset("iql", **kw)
     both = record([0, 1], [2, 1], [1, 0], 6, 2, rc_agents=[1.5, 0.0], done_next=[True, False])
@@ -498,11 +498,23 @@ def test_iql_own_transitions_train_only_the_agents_whose_action_ends():
         {"iql_reward": "team"},
         {"multistep": "nstep"},
         {"busy_obs": "current"},
+        {"discount_mode": "duration"},
     ],
 )
 def test_iql_own_transitions_reject_settings_they_do_not_define(bad):
     with pytest.raises(ValueError, match="iql_transitions='own' needs"):
         preset("iql_sim", **bad)
+
+
+def test_iql_own_transitions_discount_once_per_macro_action_whatever_the_record_length():
+    """A robot's own transition bootstraps with γ, not γ ** dur of the joint record it ends in
+    (the record may be the last short segment of a long macro-action)."""
+    table = np.arange(12, dtype=np.float32).reshape(6, 2) / 4.0
+    cfg = preset("iql_sim", gamma=0.5)
+    for dur in (1, 3, 7):
+        b = record([0], [2], [1], 6, 2, rc_agents=[1.5], dur=dur)
+        want = 1.5 + 0.5 * table[2].max()  # double Q with equal online and target tables
+        assert target_of(tabular(cfg, table, b), b) == pytest.approx(want)
 
 
 @pytest.mark.slow  # ~14 s cold; quantile mixing is an extension, not part of Qrainbow

@@ -39,7 +39,7 @@ TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(qt.TrainConfig) if f.nam
 
 def base_learner(algo: str) -> qc.LearnerConfig:
     """``preset(algo)`` with the trainer's default learner overrides."""
-    return qc.preset(algo, **qt.default_learner_overrides())
+    return qc.preset(algo, **qt.default_learner_overrides(algo))
 
 
 def make_train(learner: qc.LearnerConfig, fields: dict[str, Any]) -> qt.TrainConfig:

@@ -1,0 +1,384 @@
+"""Compare algorithms on one grid-world scenario at one budget, seeds vmapped, with CIs.
+
+    python -m experiments.compare --scenario 4L-SmallEmpty --algos qrainbow,iql_sim --seeds 5 \\
+        --steps 160000
+
+Each algorithm's seeds train in one program (``python -m experiments.train`` with
+``--eval-every 0``) in ``RUNS/<algo>/``; a run directory that is already there is resumed from its
+last checkpoint, or read if it has finished, so an interrupted comparison continues where it
+stopped. After every algorithm the results are (re)written to ``OUT.{json,md,png}``:
+
+- JSON ``{"scenario", "decisions", "episodes", "algos": {ALGO: {"seeds", "cubes", "time_cost",
+  "collisions", "return", "summary", "config"}}, "baselines", "paper"}``: per seed the mean over
+  the final evaluation's greedy episodes; ``summary[metric]`` the mean over seeds with a 95%
+  percentile-bootstrap interval over seeds;
+- Markdown: the table, beside the random and scripted policies and the paper's Tables III/IV;
+- PNG: training-episode cubes and collisions against decisions, mean over seeds and a 95%
+  bootstrap band per algorithm.
+
+Exit codes: 0 done, 2 bad options (nothing written), else the training run's code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments import paper
+from experiments import run_dir as rdir
+
+EXIT_BAD_OPTIONS = 2
+# canonical name here -> name in final_eval.json
+METRICS = {
+    "cubes": "cubes_delivered",
+    "time_cost": "time_cost",
+    "collisions": "robot_collisions",
+    "return": "return",
+}
+CURVE_METRICS = {"cubes": "cubes delivered", "collisions": "robot collisions"}
+BOOTSTRAP_RESAMPLES = 10_000
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.compare",
+        description="Train each algorithm's seeds in one program on one scenario and compare "
+        "their final greedy evaluations (mean and 95%% bootstrap CI over seeds), beside the "
+        "random and scripted policies and the paper's tables. Resumable.",
+    )
+    p.add_argument("--scenario", default="4L-SmallEmpty", help="grid-world scenario")
+    p.add_argument(
+        "--algos", default="qrainbow,iql_sim", help="comma-separated presets (default: %(default)s)"
+    )
+    p.add_argument("--seeds", type=int, default=5, help="seeds per algorithm (default: 5)")
+    p.add_argument("--seed", type=int, default=0, help="first seed value (default: 0)")
+    p.add_argument(
+        "--steps", type=int, default=160_000, help="robot decisions per seed (default: 160000)"
+    )
+    p.add_argument(
+        "--eval-episodes", type=int, default=20, help="final greedy episodes per seed (default: 20)"
+    )
+    p.add_argument(
+        "--chunk", type=int, default=None, help="iterations per compiled chunk (train's default)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="[ALGO:]KEY=VALUE",
+        help="a training override for every algorithm, or for ALGO only; repeatable",
+    )
+    p.add_argument(
+        "--runs",
+        type=Path,
+        default=None,
+        help="directory of the run directories (default: runs/compare_<scenario>_<steps>)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("benchmarks/results/reference_budget"),
+        help="results prefix: OUT.json, OUT.md, OUT.png (default: %(default)s)",
+    )
+    return p
+
+
+class CompareError(ValueError):
+    """A bad option; the message names the value and the allowed ones."""
+
+
+def _parse_algos(text: str) -> list[str]:
+    from qrainbow_jax.config import PRESETS
+
+    algos = [a.strip() for a in text.split(",") if a.strip()]
+    bad = [a for a in algos if a not in PRESETS]
+    if not algos or bad:
+        raise CompareError(f"--algos {text!r}: unknown {bad or 'empty list'}; presets: {PRESETS}")
+    if len(set(algos)) != len(algos):
+        raise CompareError(f"--algos {text!r} names an algorithm twice")
+    return algos
+
+
+def _parse_sets(items: Sequence[str], algos: Sequence[str]) -> dict[str, list[str]]:
+    """``{algo: [KEY=VALUE, ...]}`` from ``[ALGO:]KEY=VALUE`` items."""
+    out: dict[str, list[str]] = {a: [] for a in algos}
+    for item in items:
+        head, sep, rest = item.partition(":")
+        if sep and "=" not in head:
+            if head not in out:
+                raise CompareError(f"--set {item!r}: {head!r} is not one of --algos {list(algos)}")
+            out[head].append(rest)
+        else:
+            for a in algos:
+                out[a].append(item)
+    return out
+
+
+def train_argv(args: argparse.Namespace, algo: str, sets: Sequence[str], root: Path) -> list[str]:
+    """The ``experiments.train`` command line of one algorithm's run directory."""
+    argv = [
+        "--scenario", args.scenario, "--algo", algo, "--seeds", str(args.seeds),
+        "--seed", str(args.seed), "--steps", str(args.steps), "--eval-every", "0",
+        "--eval-episodes", str(args.eval_episodes), "--baseline-episodes", str(args.eval_episodes),
+        "--out", str(root),
+    ]  # fmt: skip
+    if args.chunk is not None:
+        argv += ["--chunk", str(args.chunk)]
+    for s in sets:
+        argv += ["--set", s]
+    return argv
+
+
+def _check_same_run(root: Path, args: argparse.Namespace, algo: str) -> None:
+    """Refuse to resume a run directory made for another comparison."""
+    stored = rdir.RunDir(root).read_config()
+    want = {
+        "scenario": args.scenario,
+        "algo": algo,
+        "seeds": args.seeds,
+        "seed": args.seed,
+        "steps": args.steps,
+        "eval_episodes": args.eval_episodes,
+    }
+    diff = {k: (stored.get(k), v) for k, v in want.items() if stored.get(k) != v}
+    if diff:
+        text = ", ".join(f"{k}: stored {a!r}, asked {b!r}" for k, (a, b) in diff.items())
+        raise CompareError(f"{root} holds another run ({text}); choose another --runs")
+
+
+def run_algo(args: argparse.Namespace, algo: str, sets: Sequence[str], root: Path) -> int:
+    """Train (or resume) one algorithm's run directory; 0 once it has finished."""
+    from experiments import train
+
+    status = rdir.RunDir(root).status
+    if status.is_file() and json.loads(status.read_text()).get("state") == "finished":
+        print(f"{algo}: {root} has finished; reading it", file=sys.stderr)
+        return 0
+    if (root / "config.json").is_file():
+        print(f"{algo}: resuming {root}", file=sys.stderr)
+        return train.main(["--resume", str(root)])
+    print(f"{algo}: training in {root}", file=sys.stderr)
+    return train.main(train_argv(args, algo, sets, root))
+
+
+# --------------------------------------------------------------------------------------------
+# statistics
+
+
+def bootstrap_ci(values: Sequence[float], seed: int = 0) -> tuple[float, float]:
+    """95% percentile-bootstrap interval of the mean of ``values`` (resampled with replacement)."""
+    x = np.asarray(values, np.float64)
+    if x.size == 1:
+        return float(x[0]), float(x[0])
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, (BOOTSTRAP_RESAMPLES, x.size))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def summarise(values: Sequence[float]) -> dict[str, Any]:
+    lo, hi = bootstrap_ci(values)
+    return {"mean": float(np.mean(values)), "ci95": [lo, hi]}
+
+
+def algo_result(root: Path) -> dict[str, Any]:
+    """Per-seed final evaluation and the summary of one finished run directory."""
+    rd = rdir.RunDir(root)
+    final = json.loads(rd.final_json.read_text())
+    members = sorted(final["members"], key=lambda r: r["seed"])
+    out: dict[str, Any] = {"seeds": [r["seed"] for r in members]}
+    for name, key in METRICS.items():
+        out[name] = [r[f"{key}_mean"] for r in members]
+    out["decisions"] = final.get("decisions", [[]])[0]
+    out["summary"] = {name: summarise(out[name]) for name in METRICS}
+    cfg = rd.read_config()
+    out["config"] = {k: cfg[k] for k in ("learner", "train", "env", "set", "command")}
+    return out
+
+
+def baselines_of(root: Path) -> dict[str, Any]:
+    final = json.loads(rdir.RunDir(root).final_json.read_text())
+    return {
+        name: {m: {"mean": row[f"{k}_mean"], "std": row[f"{k}_std"]} for m, k in METRICS.items()}
+        for name, row in final.get("baselines", {}).items()
+    }
+
+
+def learning_curves(root: Path, grid: np.ndarray, smooth: int = 5) -> dict[str, np.ndarray]:
+    """``{metric: f32[S, G]}`` training-episode means on ``grid`` (NaN outside a seed's range).
+
+    Each seed's chunk rows (chunks without an ended episode skipped) are smoothed by a running
+    mean over ``smooth`` rows, then interpolated at the grid's decision counts.
+    """
+    from experiments import logging_utils as lu
+
+    cfg = rdir.RunDir(root).read_config()
+    names = rdir.member_names(1, cfg["seed_values"])[0]
+    out = {m: np.full((len(names), grid.size), np.nan) for m in CURVE_METRICS}
+    for s, name in enumerate(names):
+        log = lu.read_jsonl(rdir.RunDir(root).member_log(name))
+        rows = [r for r in log if r.get("cubes") is not None]
+        if not rows:
+            continue
+        k = min(smooth, len(rows))
+        x = np.asarray([r["decisions"] for r in rows], np.float64)[k - 1 :]
+        inside = (grid >= x[0]) & (grid <= x[-1])
+        for m in CURVE_METRICS:
+            y = np.convolve([r[m] for r in rows], np.ones(k) / k, mode="valid")
+            out[m][s, inside] = np.interp(grid[inside], x, y)
+    return out
+
+
+def curve_band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, lo, hi) over seeds at each grid point, ignoring seeds without a value there."""
+    mean, lo, hi = (np.full(curves.shape[1], np.nan) for _ in range(3))
+    for g in range(curves.shape[1]):
+        col = curves[:, g][np.isfinite(curves[:, g])]
+        if col.size:
+            mean[g] = col.mean()
+            lo[g], hi[g] = bootstrap_ci(col)
+    return mean, lo, hi
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+
+
+def markdown(result: dict[str, Any]) -> str:
+    scenario = result["scenario"]
+    head = "| policy | seeds | cubes delivered | time cost (s) | robot collisions | return |"
+    lines = [
+        f"### {scenario}, {result['decisions']} robot decisions per seed",
+        "",
+        f"Final greedy evaluation, {result['episodes']} episodes per seed: mean over seeds "
+        "[95% bootstrap CI over seeds]; per seed in the JSON. Baselines: mean ± std over "
+        "episodes.",
+        "",
+        head,
+        "|---|---|---|---|---|---|",
+    ]
+    for algo, r in result["algos"].items():
+        cells = []
+        for m in METRICS:
+            s = r["summary"][m]
+            cells.append(f"{s['mean']:.1f} [{s['ci95'][0]:.1f}, {s['ci95'][1]:.1f}]")
+        lines.append(f"| {algo} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
+    for name, b in result["baselines"].items():
+        cells = [f"{b[m]['mean']:.1f} ± {b[m]['std']:.1f}" for m in METRICS]
+        lines.append(f"| {name} | – | " + " | ".join(cells) + " |")
+    for method, p in result["paper"].items():
+        t, c = p["time_cost"], p["collisions"]
+        lines.append(
+            f"| paper: {paper.METHOD_NAMES[method]} | – | all | {t[0]:.2f} ± {t[1]:.2f} | "
+            f"{c[0]:.2f} ± {c[1]:.2f} | – |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict[str, Any], curves: dict[str, dict[str, np.ndarray]], grid, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(5 * len(CURVE_METRICS), 3.6))
+    for ax, (m, label) in zip(axes, CURVE_METRICS.items(), strict=True):
+        for algo, c in curves.items():
+            mean, lo, hi = curve_band(c[m])
+            n = len(result["algos"][algo]["seeds"])
+            (line,) = ax.plot(grid, mean, label=f"{algo} ({n} seeds)")
+            ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2)
+        ax.set_xlabel("robot decisions per seed")
+        ax.set_ylabel(f"{label} per training episode")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f"{result['scenario']}: mean over seeds, 95% bootstrap band")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str, Any]:
+    """(Re)write OUT.{json,md,png} from the finished run directories in ``roots``."""
+    result: dict[str, Any] = {
+        "scenario": args.scenario,
+        "decisions": args.steps,
+        "episodes": args.eval_episodes,
+        "algos": {a: algo_result(r) for a, r in roots.items()},
+        "baselines": baselines_of(next(iter(roots.values()))),
+        "paper": {
+            method: {
+                "time_cost": paper.TIME_COST_S[args.scenario][method],
+                "collisions": paper.ROBOT_COLLISIONS[args.scenario][method],
+            }
+            for method in ("qrainbow", "baseline")
+            if args.scenario in paper.TIME_COST_S
+        },
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    rdir.write_json(args.out.with_suffix(".json"), result)
+    args.out.with_suffix(".md").write_text(markdown(result))
+    grid = np.linspace(0, args.steps, 81)
+    curves = {a: learning_curves(r, grid) for a, r in roots.items()}
+    plot(result, curves, grid, args.out.with_suffix(".png"))
+    return result
+
+
+def _validate(args: argparse.Namespace) -> tuple[list[str], dict[str, list[str]], Path]:
+    from gridworld import parse_scenario
+
+    try:
+        parse_scenario(args.scenario)
+    except ValueError as e:
+        raise CompareError(f"--scenario: {e}") from None
+    for flag, value, lo in (
+        ("--seeds", args.seeds, 1),
+        ("--seed", args.seed, 0),
+        ("--steps", args.steps, 1),
+        ("--eval-episodes", args.eval_episodes, 1),
+        ("--chunk", args.chunk if args.chunk is not None else 1, 1),
+    ):
+        if value < lo:
+            raise CompareError(f"{flag}={value} must be an integer >= {lo}")
+    algos = _parse_algos(args.algos)
+    sets = _parse_sets(args.set, algos)
+    runs = args.runs or Path("runs") / f"compare_{args.scenario}_{args.steps}"
+    for algo in algos:
+        if (runs / algo / "config.json").is_file():
+            _check_same_run(runs / algo, args, algo)
+    return algos, sets, runs
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:
+        return int(e.code or 0)
+    try:
+        algos, sets, runs = _validate(args)
+    except CompareError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_OPTIONS
+    done: dict[str, Path] = {}
+    for algo in algos:
+        root = runs / algo
+        code = run_algo(args, algo, sets[algo], root)
+        if code != 0:
+            print(f"error: {algo} stopped with exit code {code}; rerun to resume", file=sys.stderr)
+            return code
+        done[algo] = root
+        write_results(args, done)
+        print(f"{algo}: results in {args.out}.{{json,md,png}}", file=sys.stderr)
+    print(args.out.with_suffix(".md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

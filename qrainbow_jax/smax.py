@@ -13,9 +13,16 @@ Public API (N allies, A = n_enemies + 5 actions, O obs size, S world-state size,
 -> (env_state, SmaxObs, SmaxStepOut)``: no auto-reset (the episode loop of ``sequence.py``
 starts every episode from ``reset`` and masks the steps after the end).
 ``SmaxObs``: obs f32[N, O], state f32[S], avail bool[N, A], alive bool[N], features f32[N, U]
-(each ally's own rows of the world state: Qatten's keys u_i, algo-spec §2.2). The world state
-is SMAX's with unit positions divided by the map size (SMAX gives them in map units, 0–32,
-which blow up Qatten's attention logits; SMAC's state is normalised too).
+(each ally's own rows of the world state: Qatten's keys u_i, algo-spec §2.2).
+
+Bounded inputs. The agents' observations are SMAX's (relative positions / sight range and
+movement in [-1, 1]; health, last attack and cooldown fractions, type bits in [0, 1]). The world
+state is rebuilt in [0, 1] from SMAX's: per unit (allies first) health / max health, x / map width,
+y / map height, weapon cooldown / that unit type's cooldown clipped to [0, 1], six type bits (all
+zero for a dead unit); then each unit's team (0 ally, 1 enemy) and type id / 5. SMAX passes the
+raw cooldown, which a unit that does not attack lowers by ``time_per_step`` every world tick
+without bound (about -50 after 100 steps), and map-unit positions (0–32): both grow the mixer's
+state terms and Qatten's logits far beyond the returns (SMAC's state is normalised too).
 ``SmaxStepOut``: reward f32[] (team reward, shared), terminated bool[] (a side is wiped out),
 truncated bool[] (the 100-step limit without a wipe-out), won bool[] (all enemies dead and an
 ally alive: SMAX's won_battle rule), done bool[] = terminated | truncated.
@@ -31,7 +38,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 MAPS = (
@@ -84,7 +90,6 @@ class SmaxEnv:
     obs_dim: int
     state_dim: int
     episode_limit: int
-    state_scale: Any = None  # f32[S] per-entry scale of the world state
     unit_dim: int = UNIT_DIM
 
     def reset(self, key: jax.Array) -> tuple[Any, SmaxObs]:
@@ -105,10 +110,29 @@ class SmaxEnv:
         o = jnp.stack([obs[a] for a in agents]).astype(jnp.float32)
         avail_d = self.env.get_avail_actions(env_state)
         avail = jnp.stack([avail_d[a] for a in agents]).astype(jnp.bool_)
-        state = obs["world_state"].astype(jnp.float32) * self.state_scale
+        state = self._world_state(env_state.state)
         feats = state[: self.n_agents * self.unit_dim].reshape(self.n_agents, self.unit_dim)
         alive = env_state.state.unit_alive[: self.n_agents].astype(jnp.bool_)
         return SmaxObs(o, state, avail, alive, feats)
+
+    def _world_state(self, inner: Any) -> jax.Array:
+        """f32[S] SMAX's world state with every entry in [0, 1] (module docstring)."""
+        env = self.env
+        types = inner.unit_types
+        cooldown = inner.unit_weapon_cooldowns / env.unit_type_weapon_cooldowns[types]
+        units = jnp.concatenate(
+            [
+                (inner.unit_health / env.unit_type_health[types])[:, None],
+                inner.unit_positions / jnp.array([env.map_width, env.map_height]),
+                jnp.clip(cooldown, 0.0, 1.0)[:, None],
+                jax.nn.one_hot(types, self.unit_dim - 4),
+            ],
+            axis=1,
+        )
+        units = jnp.where(inner.unit_alive[:, None], units, 0.0).astype(jnp.float32)
+        n_types = env.unit_type_health.shape[0]
+        tail = [inner.unit_teams.astype(jnp.float32), types.astype(jnp.float32) / (n_types - 1)]
+        return jnp.concatenate([units.reshape(-1), *tail])
 
     def _outcome(self, env_state: Any, rewards: dict) -> SmaxStepOut:
         alive = env_state.state.unit_alive
@@ -134,11 +158,6 @@ def make_env(map_name: str, **env_kwargs: Any) -> SmaxEnv:
 
     env = HeuristicEnemySMAX(scenario=map_name_to_scenario(map_name), **env_kwargs)
     n = env.num_agents
-    n_units = n + env.num_enemies
-    unit_scale = np.ones((n_units, UNIT_DIM), np.float32)
-    unit_scale[:, 1] = 1.0 / env.map_width
-    unit_scale[:, 2] = 1.0 / env.map_height
-    scale = np.concatenate([unit_scale.reshape(-1), np.ones(2 * n_units, np.float32)])
     return SmaxEnv(
         map_name=map_name,
         env=env,
@@ -148,5 +167,4 @@ def make_env(map_name: str, **env_kwargs: Any) -> SmaxEnv:
         obs_dim=env.obs_size,
         state_dim=env.state_size,
         episode_limit=env.max_steps,
-        state_scale=scale,
     )

@@ -119,7 +119,7 @@ T, N, A, O, S = 6, 2, 4, 3, 5
 
 
 def _fake_trainer(algo="qrainbow", **over):
-    env = SmaxEnv("fake", None, N, 2, A, O, S, T, state_scale=None, unit_dim=3)
+    env = SmaxEnv("fake", None, N, 2, A, O, S, T, unit_dim=3)
     cfg = preset(algo, task="smac", replay__batch_size=2, **over)
     return sequence.build_trainer(cfg, env, sequence.LoopSettings(n_envs=2, capacity=4))
 
@@ -428,3 +428,62 @@ def test_qrainbow_beats_random_on_3m(env3m):
     random_return = float(jnp.mean(jnp.sum(rand.reward, -1)))
     assert float(np.mean(m["test_return"])) > random_return + 0.3, (m, random_return)
     assert float(np.mean(m["test_win_rate"])) > float(np.mean(rand.won)) + 0.2
+
+
+# ------------------------------------------------------------------------------ bounded inputs
+
+
+def _policy_rollout(env: SmaxEnv, key, scripted, n_steps: int):
+    """One episode's observations (and SMAX's raw world state) under random play or, where
+    ``scripted``, "attack the first available enemy, else move toward the enemies"."""
+    k_reset, k_steps = jax.random.split(key)
+    state, ob0 = env.reset(k_reset)
+    moves = jnp.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])  # N, E, S, W
+
+    def act(k, st, ob):
+        random = jax.random.categorical(k, jnp.where(ob.avail, 0.0, -jnp.inf))
+        inner = st.state
+        enemy = jnp.arange(inner.unit_alive.shape[0]) >= env.n_agents
+        w = (enemy & inner.unit_alive).astype(jnp.float32)
+        target = (inner.unit_positions * w[:, None]).sum(0) / jnp.maximum(w.sum(), 1.0)
+        toward = jnp.argmax((target - inner.unit_positions[: env.n_agents]) @ moves.T, axis=1)
+        can_attack = ob.avail[:, 5:].any(axis=1)
+        attack = 5 + jnp.argmax(ob.avail[:, 5:], axis=1)
+        aimed = jnp.where(can_attack, attack, jnp.where(ob.avail[:, :4].any(1), toward, 4))
+        return jnp.where(scripted, aimed, random).astype(jnp.int32)
+
+    def step(carry, k):
+        st, ob = carry
+        k_a, k_e = jax.random.split(k)
+        st, ob2, out = env.step(k_e, st, act(k_a, st, ob))
+        return (st, ob2), (ob2, out, env.env.get_world_state(st))
+
+    _, (obs, outs, raw) = jax.lax.scan(step, (state, ob0), jax.random.split(k_steps, n_steps))
+    return obs, outs, raw
+
+
+@pytest.mark.parametrize("map_name", ["3m", "3s5z", "3s_vs_5z", "5m_vs_6m"])
+def test_every_input_feature_stays_in_its_range_under_random_and_scripted_play(map_name):
+    """Agents' observations in [-1, 1], world state and Qatten's features in [0, 1], over whole
+    random and scripted episodes on every map of the CPU profile (SMAX's raw cooldown would
+    run far below 0 there)."""
+    env = make_env(map_name)
+    f = jax.jit(jax.vmap(partial(_policy_rollout, env, n_steps=env.episode_limit)))
+    obs, outs, raw = jax.device_get(
+        f(jax.random.split(jax.random.key(3), 4), jnp.array([False, True, False, True]))
+    )
+    live = ~np.cumsum(outs.done, axis=1).astype(bool) | outs.done  # steps up to each episode end
+    o, s = obs.obs[live], obs.state[live]
+    assert o.min() >= -1.0 and o.max() <= 1.0
+    assert s.min() >= 0.0 and s.max() <= 1.0
+    assert obs.features[live].min() >= 0.0 and obs.features[live].max() <= 1.0
+    n_units = env.n_agents + env.n_enemies
+    u = env.unit_dim
+    rs = raw[live]
+    units, raw_units = (x[:, : n_units * u].reshape(-1, n_units, u) for x in (s, rs))
+    assert raw_units[..., 3].min() < -5.0  # the raw cooldown does run away
+    np.testing.assert_allclose(units[..., 0], raw_units[..., 0], atol=1e-6)  # health fraction
+    np.testing.assert_array_equal(units[..., 4:], raw_units[..., 4:])  # type bits
+    teams = slice(n_units * u, n_units * (u + 1))
+    np.testing.assert_array_equal(s[:, teams], rs[:, teams])
+    assert outs.won[1::2].any() or map_name != "3m"  # the scripted 3m team can win

@@ -14,7 +14,7 @@ BASE_PYTHON ?= $(shell \
 	else echo python3; fi)
 
 .PHONY: venv test test-slow test-all lint format bench bench-train bench-smax train scripted \
-	check-dynamics smac-quick smac-curves report clean
+	check-dynamics smac-quick smac-curves report reproduce clean
 
 venv: $(STAMP)
 
@@ -62,12 +62,20 @@ report: $(STAMP)
 	$(PY) -m benchmarks.report
 
 # The main job: Qrainbow on the default scenario, one seed, then a 20-episode evaluation beside
-# the random and scripted policies (3 min 26 s from a fresh checkout, 2 min 46 s to 3 min 44 s
-# with .venv present on quiet 2-core machines; README "Quick start").
+# the random and scripted policies; the result is recorded in benchmarks/results/make_train.json.
+TRAIN_SCENARIO ?= 4L-SmallEmpty
 TRAIN_STEPS ?= 24000
 train: $(STAMP)
-	$(PY) -m experiments.train --scenario 4L-SmallEmpty --algo qrainbow --steps $(TRAIN_STEPS) \
-		--eval-every 0
+	@started=$$(date +%s.%N); run=runs/make_train_$$(date +%Y%m%d-%H%M%S); \
+	$(PY) -m experiments.train --scenario $(TRAIN_SCENARIO) --algo qrainbow --steps $(TRAIN_STEPS) \
+		--eval-every 0 --out $$run && \
+	$(PY) -m benchmarks.make_train_record $$run --started $$started
+
+# The paper's robot claim at the reference budget: Qrainbow against independent DQN on
+# 4L-SmallEmpty, 160k decisions, 5 seeds each (hours on 2 cores; resumable: rerun to continue).
+reproduce: $(STAMP)
+	$(PY) -m experiments.compare --scenario 4L-SmallEmpty --algos qrainbow,iql_sim --seeds 5 \
+		--steps 160000
 
 scripted: $(STAMP)
 	$(PY) -m experiments.evaluate_scripted --scenario 4L-SmallEmpty --episodes 20

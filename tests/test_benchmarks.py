@@ -50,3 +50,53 @@ def test_update_schedule_option_parses_and_rejects_clearly(capsys):
         train_bench.main(["--updates-per-iteration", "fast"])
     assert stop.value.code == 2
     assert "'fast': give 'none' or a number > 0" in capsys.readouterr().err
+
+
+def _final_row(cubes: float, time_cost: float) -> dict:
+    row = {"episodes": 20}
+    for key, v in (("cubes_delivered", cubes), ("time_cost", time_cost)):
+        row |= {f"{key}_mean": v, f"{key}_std": 1.0}
+    return (
+        row
+        | {"robot_collisions_mean": 5.0, "robot_collisions_std": 1.0}
+        | {
+            "return_mean": -3.0,
+            "return_std": 1.0,
+        }
+    )
+
+
+@pytest.mark.parametrize(
+    ("trained", "beats"), [((3.0, 100.0), True), ((3.0, 200.0), False), ((2.0, 100.0), False)]
+)
+def test_make_train_record_needs_more_cubes_and_less_time_than_random(tmp_path, trained, beats):
+    import json
+    import time
+
+    from benchmarks import make_train_record
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(
+        json.dumps({"scenario": "4L-SmallEmpty", "algo": "qrainbow", "steps": 24000})
+    )
+    final = {
+        "pooled": [_final_row(*trained)],
+        "baselines": {"random": _final_row(2.5, 160.0), "scripted": _final_row(10.0, 35.0)},
+    }
+    (run / "final_eval.json").write_text(json.dumps(final))
+    out = tmp_path / "make_train.json"
+    assert (
+        make_train_record.main([str(run), "--started", str(time.time() - 5), "--out", str(out)])
+        == 0
+    )
+    rec = json.loads(out.read_text())
+    assert rec["beats_random"] is beats
+    assert (
+        rec["trained"]["cubes"]["mean"] == trained[0]
+        and rec["random"]["time_cost"]["mean"] == 160.0
+    )
+    assert 5.0 <= rec["wall_s"] < 60.0
+    (run / "final_eval.json").write_text(json.dumps({"pooled": final["pooled"]}))
+    assert make_train_record.main([str(run), "--started", "0", "--out", str(out)]) == 2
+    assert json.loads(out.read_text()) == rec  # a failed record keeps the last one

@@ -16,7 +16,7 @@ from typing import Any
 
 MIXERS = ("qatten", "qmix", "vdn", "none")
 AGENTS = ("qmap", "mlp", "gru")
-MULTISTEP = ("none", "nstep")
+MULTISTEP = ("none", "nstep", "td_lambda")
 DISTRIBUTIONAL = ("off", "qr")
 DISCOUNT_MODES = ("duration", "per_decision")
 LOSSES = ("mse", "huber")
@@ -184,8 +184,11 @@ class LearnerConfig:
     # Rainbow switches (algo-spec §5)
     double_q: bool = True
     dueling: bool = True
+    # "nstep": n-step windows of replayed records (robot task); "td_lambda": λ-returns over
+    # whole episodes (the episode learner of the SMAX task), with λ = ``td_lambda``
     multistep: str = "none"
     n_steps: int = 3
+    td_lambda: float = 0.6
     distributional: str = "off"
     n_quantiles: int = 51
     noisy: bool = False
@@ -232,6 +235,7 @@ class LearnerConfig:
             _bool(n, f, getattr(self, f))
         _choice(n, "multistep", self.multistep, MULTISTEP)
         _range(n, "n_steps", self.n_steps, 1, integer=True)
+        _range(n, "td_lambda", self.td_lambda, 0.0, 1.0)
         _choice(n, "distributional", self.distributional, DISTRIBUTIONAL)
         _range(n, "n_quantiles", self.n_quantiles, 1, integer=True)
         _choice(n, "discount_mode", self.discount_mode, DISCOUNT_MODES)

@@ -18,6 +18,8 @@ unroll resets on ``reset[t]``; the target of transition t bootstraps from step t
 
 Loss (spec §3.3), with mask_t = filled_t · Π_{t'<t} (1 − terminated_t'):
     δ_{b,t} = Q_tot(τ_t, a_t, s_t) − [r_t + γ (1 − term_t) Q⁻_tot(τ_{t+1}, a*_{t+1}, s_{t+1})]
+    or, with ``multistep="td_lambda"``, Q_tot − G^λ_t (``targets.lambda_returns``: the
+    λ-return over the episode, Q⁻_tot as above at every step)
     L = Σ_b w_b Σ_t mask δ² / Σ mask + attend_reg_coef · Σ mask·reg / Σ mask
     p_b = Σ_t mask |δ| / sqrt(Σ_t mask)    (PyMARL2 nq_learner; the buffer adds ε_p)
 a* is the online masked argmax (double Q) or the target one.
@@ -152,7 +154,7 @@ def _check_cfg(cfg: LearnerConfig) -> None:
     bad = {
         "mixer.kind": (cfg.mixer.kind, ("vdn", "qmix", "qatten")),
         "distributional": (cfg.distributional, ("off",)),
-        "multistep": (cfg.multistep, ("none",)),
+        "multistep": (cfg.multistep, ("none", "td_lambda")),
         "network.agent": (cfg.network.agent, ("gru", "mlp")),
         "noisy": (cfg.noisy, (False,)),
     }
@@ -464,10 +466,14 @@ def sequence_td(trainer: Trainer, params, target_params, batch: Episode, gamma):
     q_next, _ = _mix(
         trainer, target_params["mixer"], _take(q_tgt[1:], a_next), state[1:], feats[1:]
     )
-    term = sw(batch.terminated).astype(jnp.float32)
-    y = sw(batch.reward) + gamma * (1.0 - term) * q_next
-    delta = q_tot - jax.lax.stop_gradient(y)
     mask = episode_masks(batch.filled, batch.terminated)
+    if cfg.multistep == "td_lambda":
+        returns = partial(targets.lambda_returns, gamma=gamma, lam=cfg.td_lambda)
+        y = sw(jax.vmap(returns)(batch.reward, batch.terminated, mask, sw(q_next)))
+    else:
+        term = sw(batch.terminated).astype(jnp.float32)
+        y = sw(batch.reward) + gamma * (1.0 - term) * q_next
+    delta = q_tot - jax.lax.stop_gradient(y)
     delta = jnp.where(mask > 0, sw(delta), 0.0)  # padding never carries values (no NaN leaks)
     return delta, mask, jnp.where(mask > 0, sw(reg), 0.0)
 

@@ -148,3 +148,44 @@ def nstep_return(
     factor = total_disc * (1.0 - term[last].astype(jnp.float32))
     del n
     return g, factor, last.astype(jnp.int32)
+
+
+def lambda_returns(
+    reward: jax.Array,
+    terminal: jax.Array,
+    valid: jax.Array,
+    q_next: jax.Array,
+    gamma: jax.Array | float,
+    lam: jax.Array | float,
+) -> jax.Array:
+    """TD(λ) targets of one episode, by a reverse scan over its transitions.
+
+    G_t = r_t + γ (1 − terminal_t) [(1 − λ) Q⁻_{t+1} + λ G_{t+1}], where G_{t+1} is replaced by
+    Q⁻_{t+1} when transition t+1 is not ``valid`` (the episode ended at t, or t is the last
+    row): a truncated episode bootstraps from its last observation. λ = 0 gives the one-step
+    target r_t + γ (1 − terminal_t) Q⁻_{t+1}; λ = 1 the discounted return to the end,
+    bootstrapped once there (PyMARL2's ``build_td_lambda_targets``).
+
+    Args:
+      reward, terminal, valid: [T] per transition (``valid`` 0 for padding and after a terminal).
+      q_next: f32[T], Q⁻_tot of the observation after transition t (from the target network).
+
+    Returns:
+      f32[T] targets; rows where ``valid`` is 0 hold values that the loss must mask.
+    """
+    chex.assert_rank([reward, terminal, valid, q_next], 1)
+    chex.assert_equal_shape([reward, terminal, valid, q_next])
+    gamma = jnp.asarray(gamma, jnp.float32)
+    lam = jnp.asarray(lam, jnp.float32)
+    next_valid = jnp.concatenate([valid[1:].astype(jnp.bool_), jnp.zeros((1,), jnp.bool_)])
+    cont = gamma * (1.0 - terminal.astype(jnp.float32))
+
+    def back(g_next, row):
+        r, c, q, nv = row
+        g_after = jnp.where(nv, g_next, q)
+        g = r + c * ((1.0 - lam) * q + lam * g_after)
+        return g, g
+
+    rows = (reward.astype(jnp.float32), cont, q_next.astype(jnp.float32), next_valid)
+    _, g = jax.lax.scan(back, jnp.float32(0.0), rows, reverse=True)
+    return g

@@ -198,6 +198,11 @@ class TrainConfig:
         if self.eval_epsilon is not None:
             _number("eval_epsilon", self.eval_epsilon, 0.0, 1.0)
         rollout.Storage(self.storage_dtype, self.storage_scale)  # validates both
+        if self.learner.multistep == "td_lambda":
+            raise ValueError(
+                "TrainConfig: learner.multistep='td_lambda' is for the episode learner (SMAX); "
+                "the robot trainer replays macro-transitions: allowed 'none' or 'nstep'"
+            )
         if self.learner.multistep == "nstep" and self.learner.bootstrap_on_truncation:
             raise ValueError(
                 "TrainConfig: learner.multistep='nstep' needs bootstrap_on_truncation=False "

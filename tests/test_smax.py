@@ -165,6 +165,57 @@ def test_episode_masks():
     np.testing.assert_array_equal(sequence.episode_masks(filled, term), [1, 1, 1, 0, 0, 0])
 
 
+def test_lambda_returns_match_hand_computed_values():
+    """γ = 0.9, λ = 0.6; q_next[t] is Q⁻ of the observation after transition t.
+    Terminal at t = 2 (rows 3-4 padding): G2 = 2 (no bootstrap),
+    G1 = 0 + 0.9 (0.4·4 + 0.6·2) = 2.52, G0 = 1 + 0.9 (0.4·3 + 0.6·2.52) = 3.4408.
+    Truncated after t = 2 (no terminal), q_next = 2, 3, 4: H2 = 1 + 0.9·4 = 4.6,
+    H1 = 1 + 0.9 (0.4·3 + 0.6·4.6) = 4.564, H0 = 1 + 0.9 (0.4·2 + 0.6·4.564) = 4.18456."""
+    from qrainbow_jax.targets import lambda_returns
+
+    g = lambda_returns(
+        jnp.array([1.0, 0.0, 2.0, 0.5, 0.0]),
+        jnp.array([0, 0, 1, 0, 0], bool),
+        jnp.array([1, 1, 1, 0, 0], bool),
+        jnp.array([3.0, 4.0, 5.0, 6.0, 7.0]),
+        0.9,
+        0.6,
+    )
+    np.testing.assert_allclose(g[:3], [3.4408, 2.52, 2.0], rtol=1e-6)
+    h = lambda_returns(
+        jnp.ones(3), jnp.zeros(3, bool), jnp.ones(3, bool), jnp.array([2.0, 3.0, 4.0]), 0.9, 0.6
+    )
+    np.testing.assert_allclose(h, [4.18456, 4.564, 4.6], rtol=1e-6)
+    # λ = 0 is the one-step target, λ = 1 the discounted return bootstrapped at the end
+    q, r = jnp.array([2.0, 3.0, 4.0]), jnp.array([1.0, -1.0, 0.5])
+    ones, no = jnp.ones(3, bool), jnp.zeros(3, bool)
+    np.testing.assert_allclose(lambda_returns(r, no, ones, q, 0.9, 0.0), r + 0.9 * q, rtol=1e-6)
+    full = 1.0 + 0.9 * (-1.0 + 0.9 * (0.5 + 0.9 * 4.0))
+    assert float(lambda_returns(r, no, ones, q, 0.9, 1.0)[0]) == pytest.approx(full)
+
+
+def test_td_lambda_zero_is_the_one_step_loss_and_other_lambdas_differ(fake):
+    """Every mixer: multistep='td_lambda' with λ = 0 gives the one-step loss; λ = 0.6 another."""
+    for algo in ("qrainbow", "qmix", "vdn"):
+        tr = _fake_trainer(algo)
+        params = sequence.init_params(tr, jax.random.key(0))
+        ep = _episodes(jax.random.key(9), end=T, terminal=False)
+        one = _loss_and_grads(tr, params, ep)[0]
+        lam0 = _loss_and_grads(
+            _fake_trainer(algo, multistep="td_lambda", td_lambda=0.0), params, ep
+        )
+        lam6 = _loss_and_grads(_fake_trainer(algo, multistep="td_lambda"), params, ep)
+        np.testing.assert_allclose(lam0[0], one, rtol=1e-6)
+        assert not np.isclose(lam6[0], one)
+
+
+def test_the_robot_trainer_refuses_td_lambda():
+    from qrainbow_jax.train import TrainConfig
+
+    with pytest.raises(ValueError, match="td_lambda.*episode learner.*'none' or 'nstep'"):
+        TrainConfig(learner=preset("qrainbow", multistep="td_lambda"))
+
+
 def test_padding_changes_nothing(fake):
     """Spec test 13: padded steps change neither loss, nor gradients, nor priorities."""
     tr, params = fake

@@ -61,9 +61,11 @@ bench-smax: $(STAMP)
 report: $(STAMP)
 	$(PY) -m benchmarks.report
 
-# The main job: Qrainbow on the default scenario, one seed, then a 20-episode evaluation beside
-# the random and scripted policies; the result is recorded in benchmarks/results/make_train.json.
-TRAIN_SCENARIO ?= 4L-SmallEmpty
+# The main job: Qrainbow on 4R-SmallEmpty, one seed, then a 20-episode evaluation beside the
+# random and scripted policies, recorded in benchmarks/results/make_train.json. 4R-SmallEmpty is
+# the paper scenario that learns within minutes on 2 cores; 4L-SmallEmpty needs the reference
+# budget (make reproduce).
+TRAIN_SCENARIO ?= 4R-SmallEmpty
 TRAIN_STEPS ?= 24000
 train: $(STAMP)
 	@started=$$(date +%s.%N); run=runs/make_train_$$(date +%Y%m%d-%H%M%S); \

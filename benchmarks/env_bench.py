@@ -32,7 +32,7 @@ from pathlib import Path
 DEFAULT_SCENARIOS = ("4L-SmallEmpty", "4L-LargeDoors")
 DEFAULT_N_ENVS = (1, 64, 512)
 RESULTS = Path(__file__).parent / "results" / "env.json"
-# Reference (pybullet, one process, this kind of 2-core machine), ../shared/anchors.md.
+# Reference (pybullet, one process, measured on this kind of 2-core machine).
 REFERENCE_DECISIONS_PER_S = {"4L-SmallEmpty": (9.0, 9.7), "4L-LargeDoors": (7.0, 7.0)}
 REFERENCE_SIM_STEPS_PER_S = {"4L-SmallEmpty": (270.0, 290.0), "4L-LargeDoors": (300.0, 300.0)}
 

@@ -12,7 +12,7 @@ per seed. Only real (filled) env steps are counted (collection stops stepping af
 alone for one seed: one ``collect`` of 8 episodes (random policy), one ``learn_step`` jitted
 on its own and the same ``learn_step`` inside a compiled ``fori_loop`` (the in-loop check).
 
-Reference (``../shared/anchors.md``, same kind of machine, unloaded): JaxMARL's QMIX on SMAX
+Reference (measured on the same kind of machine, unloaded): JaxMARL's QMIX on SMAX
 3s5z, GRU hidden 64, 780 env steps/s with one seed, 306 per seed with two vmapped seeds.
 """
 

@@ -198,7 +198,7 @@ def algo_result(root: Path) -> dict[str, Any]:
     out["decisions"] = final.get("decisions", [[]])[0]
     out["summary"] = {name: summarise(out[name]) for name in METRICS}
     cfg = rd.read_config()
-    out["config"] = {k: cfg[k] for k in ("learner", "train", "env", "set", "command")}
+    out["config"] = {k: cfg[k] for k in ("learner", "train", "env", "set")}
     return out
 
 

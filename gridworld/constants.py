@@ -1,7 +1,7 @@
 """Constants of the grid world: robot types, body geometry, timing, rewards, map codes.
 
 All lengths in metres, all times in reference sim steps (1/240 s), as in the reference
-(``../shared/specs/sim-spec.md``). Nothing here depends on the resolution.
+(the Spatial Intention Maps environment). Nothing here depends on the resolution.
 """
 
 from __future__ import annotations

@@ -20,13 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments import run_dir as rdir
-
-METRICS = {
-    "cubes": "cubes_delivered",
-    "time_cost": "time_cost",
-    "collisions": "robot_collisions",
-    "return": "return",
-}
+from experiments.compare import METRICS
 
 
 def _policy(row: dict[str, Any]) -> dict[str, dict[str, float]]:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments import paper
+from experiments import paper, stats
 from experiments import run_dir as rdir
 
 EXIT_BAD_OPTIONS = 2
@@ -173,12 +173,7 @@ def run_algo(args: argparse.Namespace, algo: str, sets: Sequence[str], root: Pat
 
 def bootstrap_ci(values: Sequence[float], seed: int = 0) -> tuple[float, float]:
     """95% percentile-bootstrap interval of the mean of ``values`` (resampled with replacement)."""
-    x = np.asarray(values, np.float64)
-    if x.size == 1:
-        return float(x[0]), float(x[0])
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, (BOOTSTRAP_RESAMPLES, x.size))].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
+    lo, hi = stats.bootstrap_ci(values, np.random.default_rng(seed), BOOTSTRAP_RESAMPLES)
     return float(lo), float(hi)
 
 

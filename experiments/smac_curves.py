@@ -39,6 +39,10 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import stats
+
+BOOTSTRAP_RESAMPLES = 2000  # per interval of the results tables
+
 ALGOS = ("qrainbow", "qatten", "qmix", "vdn")
 SEED_AXIS = "seed"  # the vmap axis over seeds (sequence.train_until: seed_axis)
 MAPS = ("3s5z", "3s_vs_5z", "5m_vs_6m", "3m")
@@ -316,15 +320,6 @@ def _record(args, points: list[dict], wall: float, compile_s: float, runner) -> 
 # outputs
 
 
-def bootstrap_ci(x: np.ndarray, rng: np.random.Generator, n: int = 2000) -> tuple[float, float]:
-    """95 % percentile bootstrap interval of the mean of ``x`` (axis 0 = seeds)."""
-    x = np.asarray(x, float)
-    idx = rng.integers(0, len(x), size=(n, len(x)))
-    means = x[idx].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5], axis=0)
-    return lo, hi
-
-
 def _table(results: dict, key: str, scale: float, fmt: str, with_paper: bool) -> list[str]:
     """Markdown rows of ``key`` (a per-seed final value) as mean [95 % CI] per map/algo."""
     rng = np.random.default_rng(0)
@@ -340,7 +335,7 @@ def _table(results: dict, key: str, scale: float, fmt: str, with_paper: bool) ->
                 cells.append("–")
                 continue
             x = scale * np.array([_final(s, key) for s in runs[m][a]["seeds"]])
-            lo, hi = bootstrap_ci(x, rng)
+            lo, hi = stats.bootstrap_ci(x, rng, BOOTSTRAP_RESAMPLES)
             paper = PAPER.get(a, {}).get(PAPER_MAP.get(m, m)) if with_paper else None
             ref = f" (paper {paper})" if paper is not None else ""
             at = runs[m][a].get("stopped_at", runs[m][a].get("steps", 0))
@@ -388,7 +383,7 @@ def write_figure(results: dict, path: Path) -> None:
                 ]
             )
             wins = 100 * np.array([s["curve"]["test_win_rate"] for s in rec["seeds"]])
-            lo, hi = bootstrap_ci(wins, rng)
+            lo, hi = stats.bootstrap_ci(wins, rng, BOOTSTRAP_RESAMPLES)
             ax.plot(steps, wins.mean(0), label=a)
             ax.fill_between(steps, lo, hi, alpha=0.2)
         ax.set_title(f"{m} (for {PAPER_MAP.get(m, m)})")

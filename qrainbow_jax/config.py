@@ -16,7 +16,7 @@ from typing import Any
 
 MIXERS = ("qatten", "qmix", "vdn", "none")
 AGENTS = ("qmap", "mlp", "gru")
-MULTISTEP = ("none", "nstep", "td_lambda")
+MULTISTEP = ("none", "nstep", "macro", "td_lambda")
 DISTRIBUTIONAL = ("off", "qr")
 DISCOUNT_MODES = ("duration", "per_decision")
 LOSSES = ("mse", "huber")
@@ -184,7 +184,9 @@ class LearnerConfig:
     # Rainbow switches (algo-spec §5)
     double_q: bool = True
     dueling: bool = True
-    # "nstep": n-step windows of replayed records (robot task); "td_lambda": λ-returns over
+    # "nstep": n-step windows of replayed records (robot task); "macro": windows that end once
+    # every agent has finished the macro-action it ran in the window's first record, at most
+    # ``n_steps`` records (robot task, docs/architecture.md §3); "td_lambda": λ-returns over
     # whole episodes (the episode learner of the SMAX task), with λ = ``td_lambda``
     multistep: str = "none"
     n_steps: int = 3
@@ -272,9 +274,6 @@ class LearnerConfig:
         _range(n, "tau", self.tau, 0.0, 1.0, lo_open=True)
         if self.target_update == "hard" and self.tau != 1.0:
             raise ValueError(f"{n}.tau={self.tau!r} must be 1.0 with target_update='hard'")
-        if not self.async_macro and self.discount_mode != "duration":
-            # harmless (dur ≡ 1 makes the modes equal) but almost certainly a config slip
-            pass
 
     # derived values
     @property
@@ -286,8 +285,14 @@ class LearnerConfig:
         return self.mixer.kind
 
     @property
+    def windowed(self) -> bool:
+        """The learner reads windows of replayed records ([B, n] batches)."""
+        return self.multistep in ("nstep", "macro")
+
+    @property
     def effective_n_steps(self) -> int:
-        return self.n_steps if self.multistep == "nstep" else 1
+        """Records per replayed window: ``n_steps`` when windowed, else 1."""
+        return self.n_steps if self.windowed else 1
 
     @property
     def n_heads_out(self) -> int:

@@ -26,8 +26,8 @@ argmax at τ', an independent one for the target net).
 "attend_reg". With ``cfg.mixer.kind == "none"`` the mixer is not called (IQL: per-agent loss).
 
 Batch layout: a :class:`~qrainbow_jax.types.MacTransition` with leading axis B, or [B, n] for
-``multistep="nstep"`` (record j and the n−1 records after it; ``mask`` marks records that
-belong to record j's episode).
+``multistep="nstep"`` or ``"macro"`` (record j and the n−1 records after it; ``mask`` marks
+records that belong to record j's episode).
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def _init_arrays(key: jax.Array, example_batch: MacTransition, spec: LearnerSpec
     cfg = spec.cfg
     k_agents, k_mixer = jax.random.split(key)
     ex = example_batch
-    if cfg.multistep == "nstep":
+    if cfg.windowed:
         ex = jax.tree.map(lambda x: x[:, 0], ex)
     obs0 = ex.obs[0]
     agent_params = team_init(spec.team_networks, k_agents, obs0)
@@ -275,7 +275,7 @@ def _means(q: jax.Array, cfg: LearnerConfig) -> jax.Array:
 
 def _split_window(batch: MacTransition, cfg: LearnerConfig, gamma: jax.Array, n_agents: int):
     """(record j, bootstrap record, G [B] or [B, N], factor [B], item mask [B])."""
-    if cfg.multistep != "nstep":
+    if not cfg.windowed:
         rec = batch
         mask = jnp.ones(rec.rc.shape, jnp.float32) if rec.mask is None else rec.mask
         g, factor = jax.vmap(
@@ -287,6 +287,8 @@ def _split_window(batch: MacTransition, cfg: LearnerConfig, gamma: jax.Array, n_
         return rec, rec, g, factor, mask.astype(jnp.float32)
 
     valid = jnp.ones(batch.rc.shape, jnp.float32) if batch.mask is None else batch.mask
+    if cfg.multistep == "macro":  # end each window once every agent has re-decided
+        valid = jax.vmap(targets.macro_window)(batch.done_next, valid)
     rec = jax.tree.map(lambda x: x[:, 0], batch)
     ret = jax.vmap(lambda r, d, t, v: targets.nstep_return(r, d, t, v, gamma, cfg.discount_mode))
     g, factor, last = ret(batch.rc, batch.dur, batch.terminal, valid)

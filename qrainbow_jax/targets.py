@@ -150,6 +150,28 @@ def nstep_return(
     return g, factor, last.astype(jnp.int32)
 
 
+def macro_window(done_next: jax.Array, valid: jax.Array) -> jax.Array:
+    """The records of a window that a ``multistep="macro"`` target uses.
+
+    The window starts at record 0 and ends with the first record by whose end every agent has
+    finished the macro-action it was running (``done_next`` seen at least once per agent), so
+    that no agent's bootstrap term is the held (observation, macro-action) it was trained on
+    in record 0. Later records are dropped; a window that never closes keeps all its records.
+
+    Args:
+      done_next: bool[n, N] per record and agent, in time order.
+      valid: [n] the window's validity (0 for padding or another episode's records).
+
+    Returns:
+      ``valid`` (same dtype) with the records after the closing one set to 0.
+    """
+    chex.assert_rank([done_next, valid], [2, 1])
+    finished = jnp.cumsum(done_next.astype(jnp.int32), axis=0) > 0  # [n, N]
+    closed = jnp.all(finished, axis=1)  # window closed by the end of record k
+    closed_before = jnp.concatenate([jnp.zeros((1,), jnp.bool_), closed[:-1]])
+    return jnp.where(closed_before, jnp.zeros_like(valid), valid)
+
+
 def lambda_returns(
     reward: jax.Array,
     terminal: jax.Array,

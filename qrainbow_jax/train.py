@@ -74,7 +74,8 @@ One iteration (all inside the compiled program)
    vmap); floor(credit) updates run (at most ``max_updates_per_iteration``) in a
    ``lax.while_loop``: sample with β, decode, learner
    ``update`` (which also does the target update every ``target_period`` updates; with
-   ``multistep="nstep"`` each sampled record comes with the same env's next n−1 records,
+   ``multistep="nstep"`` or ``"macro"`` each sampled record comes with the same env's next n−1
+   records,
    :func:`replay_windows`), then PER
    priorities ``(|δ| + eps)^per_alpha`` (alpha applied here so it can be traced; the buffer
    itself is built with alpha = 1, eps = 0).
@@ -201,11 +202,12 @@ class TrainConfig:
         if self.learner.multistep == "td_lambda":
             raise ValueError(
                 "TrainConfig: learner.multistep='td_lambda' is for the episode learner (SMAX); "
-                "the robot trainer replays macro-transitions: allowed 'none' or 'nstep'"
+                "the robot trainer replays macro-transitions: allowed 'none', 'nstep' or 'macro'"
             )
-        if self.learner.multistep == "nstep" and self.learner.bootstrap_on_truncation:
+        if self.learner.windowed and self.learner.bootstrap_on_truncation:
             raise ValueError(
-                "TrainConfig: learner.multistep='nstep' needs bootstrap_on_truncation=False "
+                f"TrainConfig: learner.multistep={self.learner.multistep!r} needs "
+                "bootstrap_on_truncation=False "
                 "(the replay's windows are cut at terminal records, and only then is every "
                 "episode end terminal); got bootstrap_on_truncation=True"
             )
@@ -501,7 +503,7 @@ def init_runner(
     obs, env_state = jax.vmap(st.env.reset, in_axes=(0, None))(jax.random.split(k_env, e), params)
     example = _example_record(st, obs)
     batch1 = jax.tree.map(lambda x: x[None], rollout.decode_record(example, st.cfg.storage))
-    if st.cfg.learner.multistep == "nstep":  # the learner's example batch is [B, n]
+    if st.cfg.learner.windowed:  # the learner's example batch is [B, n]
         n = st.cfg.learner.effective_n_steps
         batch1 = jax.tree.map(lambda x: jnp.repeat(x[:, None], n, axis=1), batch1)
     learner = init_learner(
@@ -600,7 +602,7 @@ def _update_once(st: _Static, hp: TrainHyperParams, beta, key, learner, buf):
     k_sample, k_update = jax.random.split(key)
     sample = st.buffer.sample(buf, k_sample, beta)
     items = sample.items
-    if st.cfg.learner.multistep == "nstep":
+    if st.cfg.learner.windowed:
         n = st.cfg.learner.effective_n_steps
         items, valid = replay_windows(buf.items, buf.write_index, sample.indices, n, st.cfg.n_envs)
         items = items.replace(mask=valid)

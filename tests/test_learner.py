@@ -366,6 +366,28 @@ def test_nstep_learner_golden_and_n1():
     assert target_of(plain, recs[0]) == pytest.approx(1.0 + 0.5 * 1.0)
 
 
+def test_macro_window_target_skips_the_held_self_term():
+    """Two agents, VDN, γ = 0.5. Agent 1 finishes in record 0 and starts a new macro-action
+    (row 3, action 0) that is still running at the end of record 1; agent 0 runs one
+    macro-action from row 0 until the end of record 1. The "macro" target ends there:
+    y = 1 + 0.5·2 + 0.5^3 (max Q(row 2) + Q(row 3, 0)) = 2 + 0.125 · 3.25; it never uses
+    agent 0's held Q(row 0, 0), which the 1-step target bootstraps on, nor record 2."""
+    table = np.array([[0.5, 0.0], [0.0, 2.0], [3.0, 1.0], [0.25, 4.0], [6.0, 0.0]])
+    t, f = True, False
+    recs = [
+        record([0, 1], [0, 3], [0, 1], 5, 2, rc=1.0, dur=1, done_next=[f, t]),
+        record([0, 3], [2, 3], [0, 0], 5, 2, rc=2.0, dur=2, done_next=[t, f], decide=[f, t]),
+        record([2, 3], [4, 4], [1, 0], 5, 2, rc=8.0, dur=1, done_next=[t, t]),
+    ]
+    window = jax.tree.map(lambda *x: jnp.stack(x, axis=1), *recs)  # [1, 3, ...]
+    macro = tabular(vdn_cfg(multistep="macro", n_steps=3), table, window)
+    assert target_of(macro, window) == pytest.approx(2.0 + 0.125 * 3.25)
+    nstep = tabular(vdn_cfg(multistep="nstep", n_steps=3), table, window)
+    assert target_of(nstep, window) == pytest.approx(2.0 + 0.125 * 8.0 + 0.0625 * 12.0)
+    plain = tabular(vdn_cfg(), table, recs[0])
+    assert target_of(plain, recs[0]) == pytest.approx(1.0 + 0.5 * (0.5 + 4.0))
+
+
 # ------------------------------------------------------------------ synchronous = double Q
 
 

@@ -212,7 +212,7 @@ def test_td_lambda_zero_is_the_one_step_loss_and_other_lambdas_differ(fake):
 def test_the_robot_trainer_refuses_td_lambda():
     from qrainbow_jax.train import TrainConfig
 
-    with pytest.raises(ValueError, match="td_lambda.*episode learner.*'none' or 'nstep'"):
+    with pytest.raises(ValueError, match="td_lambda.*episode learner.*'none', 'nstep' or 'macro'"):
         TrainConfig(learner=preset("qrainbow", multistep="td_lambda"))
 
 

@@ -187,6 +187,21 @@ def test_nstep_with_n1_is_one_step():
             assert float(g1) == float(gn) and float(f1) == float(fn) and int(last) == 0
 
 
+def test_macro_window_ends_once_every_agent_has_redecided():
+    """Agent 0 finishes in record 1, agent 1 in record 0: records 0 and 1 are used, 2 and 3
+    not; a window in which some agent never finishes keeps every valid record."""
+    t, f = True, False
+    done = jnp.array([[f, t], [t, f], [f, t], [t, t]])
+    ones = jnp.ones(4, jnp.float32)
+    np.testing.assert_array_equal(np.asarray(targets.macro_window(done, ones)), [1, 1, 0, 0])
+    never = jnp.array([[f, t], [f, f], [f, t], [f, f]])
+    np.testing.assert_array_equal(np.asarray(targets.macro_window(never, ones)), [1, 1, 1, 1])
+    padded = jnp.array([1.0, 0.0, 0.0, 0.0])  # record 1 is another episode's
+    np.testing.assert_array_equal(np.asarray(targets.macro_window(done, padded)), [1, 0, 0, 0])
+    both = jnp.array([[t, t], [f, f], [f, f], [f, f]])  # everyone finishes in record 0: 1-step
+    np.testing.assert_array_equal(np.asarray(targets.macro_window(both, ones)), [1, 0, 0, 0])
+
+
 # ------------------------------------------------------------------ losses (22, 26)
 
 

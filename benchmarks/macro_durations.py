@@ -7,6 +7,14 @@ and a robot's own macro-action duration (primitive steps from one of its decisio
 The reference discounts once per robot macro-action by 0.85, so the team learner's per-primitive-
 step γ (:func:`qrainbow_jax.train.robot_gamma`) should give ``γ ** macro-action ≈ 0.85``; the last
 column prints that value for the default configuration.
+
+A second table measures the held self-terms of the team target: in a record's bootstrap a robot
+whose macro-action is still running appears with the same held (observation, macro-action) as in
+the record itself, so its Q regresses on γ^dur times its own value. It prints, per target
+window, the mean window length in records, the share of windows that reach their cap before every
+robot has re-decided, and the self weight E[γ^D · 1(robot still on its first macro-action)]
+per robot term: for 1-step records, for fixed n-step windows, and for the ``multistep="macro"``
+windows capped at n records (:func:`qrainbow_jax.targets.macro_window`).
 """
 
 from __future__ import annotations
@@ -57,6 +65,32 @@ def robot_macro_durations(dur: np.ndarray, decide: np.ndarray) -> np.ndarray:
     return np.concatenate([np.diff(start[decide[:, i]]) for i in range(decide.shape[1])])
 
 
+def held_self_terms(
+    dur: np.ndarray, decide: np.ndarray, gamma: float, n: int, until_redecided: bool
+) -> tuple[float, float, float]:
+    """(mean window length, share capped, self weight) of targets over windows of records.
+
+    dur i32[T], decide bool[T, N] as from :func:`durations` (record t's ``done_next`` is
+    ``decide[t + 1]``). A window starts at every record t < T − n and takes n records, or with
+    ``until_redecided`` stops after the first record by whose end every robot has re-decided.
+    """
+    done_next, d = decide[1:], dur[:-1]
+    lengths, capped, self_weight = [], [], []
+    for t in range(len(d) - n):
+        seen = np.zeros(decide.shape[1], bool)
+        span, k = 0, 0
+        while k < n:
+            seen |= done_next[t + k]
+            span += int(d[t + k])
+            k += 1
+            if until_redecided and seen.all():
+                break
+        lengths.append(k)
+        capped.append(not seen.all())
+        self_weight.append(float(np.mean(~seen)) * gamma**span)
+    return float(np.mean(lengths)), float(np.mean(capped)), float(np.mean(self_weight))
+
+
 def main(argv: list[str] | None = None) -> None:
     from qrainbow_jax.train import make_train_config
 
@@ -72,14 +106,24 @@ def main(argv: list[str] | None = None) -> None:
         f"| γ ** mean at γ = {gamma:g} |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    for name in ("random", "scripted"):
-        dur, decide = durations(args.scenario, name, args.steps, args.seed)
+    policies = ("random", "scripted")
+    rollouts = {n: durations(args.scenario, n, args.steps, args.seed) for n in policies}
+    for name, (dur, decide) in rollouts.items():
         macro = robot_macro_durations(dur, decide)
         p10, p90 = np.percentile(macro, [10, 90])
         print(
             f"| {name} | {np.median(dur):g} | {dur.mean():.2f} | {np.median(macro):g} | "
             f"{macro.mean():.2f} | {p10:g} | {p90:g} | {gamma ** macro.mean():.3f} |"
         )
+    print(f"\nheld self-terms of the team target (γ = {gamma:g} per primitive step)")
+    print("| policy | target | records per window | capped | self weight |")
+    print("|---|---|---|---|---|")
+    windows = [("1-step", 1, False), ("n-step, n = 3", 3, False)]
+    windows += [(f"macro, at most {n}", n, True) for n in (4, 8)]
+    for name, (dur, decide) in rollouts.items():
+        for label, n, until in windows:
+            length, capped, weight = held_self_terms(dur, decide, gamma, n, until)
+            print(f"| {name} | {label} | {length:.2f} | {capped:.3f} | {weight:.3f} |")
 
 
 if __name__ == "__main__":

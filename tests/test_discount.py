@@ -36,3 +36,17 @@ def test_the_baseline_discounts_once_per_macro_action():
     assert robot_gamma("duration") == pytest.approx(0.85 ** (1 / 4.9), abs=5e-4)
     with pytest.raises(ValueError, match="'yearly'.*duration.*per_decision"):
         robot_gamma("yearly")
+
+
+def test_held_self_terms_counts_robots_still_on_their_first_macro_action():
+    """Records: robot 1 re-decides after record 0, robot 0 after record 1; durations 1, 2."""
+    dur = np.array([1, 2, 1, 1])
+    decide = np.array([[1, 1], [0, 1], [1, 0], [1, 1]], bool)
+    # 1-step windows at t = 0, 1: robot 0 still busy after record 0 (γ^1), robot 1 after
+    # record 1 (γ^2); half the robot terms of each are self-terms
+    length, capped, weight = md.held_self_terms(dur, decide, 0.5, 1, until_redecided=False)
+    assert (length, capped) == (1, 1.0)
+    assert weight == pytest.approx(np.mean([0.5 * 0.5, 0.5 * 0.25]))
+    # the macro window from t = 0 runs two records (until robot 0 re-decides): no self-term
+    length, capped, weight = md.held_self_terms(dur, decide, 0.5, 2, until_redecided=True)
+    assert (length, capped, weight) == (2, 0.0, 0.0)

@@ -128,7 +128,7 @@ def test_cli_rejects_bad_values(capsys):
             cli.main(argv)
         assert err.value.code == 2
         msg = capsys.readouterr().err
-        assert needle in msg and "allowed" in msg or "positive integer" in msg, msg
+        assert needle in msg and ("allowed" in msg or "positive integer" in msg), msg
 
 
 def test_cli_help(capsys):
@@ -147,5 +147,12 @@ def test_real_env_smoke():
     env = gridworld.make("4R-SmallEmpty")
     res = evaluate.evaluate(env, policies.scripted_policy, jax.random.key(0), 2, max_macro_steps=40)
     assert res.n_cubes == 10 and res.time_cost_s.shape == (2,)
-    assert np.isfinite(res.time_cost_s).all() and (res.decisions > 0).all()
-    assert np.all(res.terminated | res.truncated | res.capped)
+    # the scripted rescue team marks every cube within 40 macro-steps (33 and 38 decisions)
+    assert res.terminated.all() and not (res.truncated | res.capped).any()
+    np.testing.assert_array_equal(res.cubes_delivered, 10)
+    assert (res.time_cost_s > 0).all() and (res.decisions > 0).all()
+    # five macro-steps are too few: both episodes are capped, with their counters so far
+    key = jax.random.key(0)
+    short = evaluate.evaluate(env, policies.scripted_policy, key, 2, max_macro_steps=5)
+    assert short.capped.all() and not (short.terminated | short.truncated).any()
+    assert (short.cubes_delivered < 10).all() and (short.time_cost_s < res.time_cost_s).all()

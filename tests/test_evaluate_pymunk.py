@@ -71,10 +71,9 @@ def test_evaluate_in_pymunk_beside_the_grid(rescue_run, capsys):
     phys = res["pymunk"]
     assert phys["members"][0]["episodes"] == 2 and phys["pooled"][0]["seed"] == "pooled"
     assert set(phys["metrics"]) >= {"time_cost", "robot_collisions", "cubes_delivered"}
-    ends = phys["episode_ends"]
-    assert ends["terminated"] + ends["truncated"] + ends["capped"] == 2
-    # the scripted heuristic rescues cubes in physics too
-    assert phys["pooled"][0]["cubes_delivered_mean"] > 0
+    # the scripted heuristic rescues every cube in physics too, well within 300 decisions
+    assert phys["episode_ends"] == {"terminated": 2, "truncated": 0, "capped": 0}
+    assert phys["pooled"][0]["cubes_delivered_mean"] == 10
     assert phys["pooled"][0]["time_cost_mean"] > 0
     table = (latest / "table.md").read_text()
     assert "grid world" in table and "pymunk physics" in table and "pymunk episode ends" in out

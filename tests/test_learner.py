@@ -440,6 +440,25 @@ def test_synchronous_case_equals_ordinary_double_q():
 # ------------------------------------------------------------------ switches
 
 
+def test_attend_reg_coef_adds_the_regulariser_to_the_loss_and_zero_removes_it():
+    cfg = preset("qrainbow")  # qatten
+    b = random_batch(jax.random.key(4))
+    ls = mlp_learner(cfg, b)
+    keys = (jax.random.key(1), jax.random.key(2))
+
+    def loss_and_aux(coef):
+        hp = HyperParams.from_config(cfg, attend_reg_coef=coef)
+        return loss_fn(ls.params, ls.target_params, b, jnp.ones(8), keys, hp, ls.spec)
+
+    loss0, aux0 = loss_and_aux(0.0)
+    loss1, aux1 = loss_and_aux(0.5)
+    assert float(aux0["attend_reg"]) > 0.0  # there is a regulariser to remove
+    assert float(loss0) == pytest.approx(float(aux0["td_loss"]), rel=1e-6)
+    assert float(loss1) == pytest.approx(
+        float(aux1["td_loss"]) + 0.5 * float(aux1["attend_reg"]), rel=1e-6
+    )
+
+
 def test_importance_weights_scale_loss():
     cfg = preset("qrainbow", mixer__kind="vdn")
     b = random_batch(jax.random.key(0))

@@ -207,7 +207,7 @@ def test_attention_regulariser_uses_unscaled_logits_and_entropy_bound():
     assert float(jnp.min(aux["entropy"])) >= 0.0
     lam = aux["lambdas"]
     np.testing.assert_allclose(aux["entropy"], -jnp.sum(lam * jnp.log(lam), -1), rtol=1e-4)
-    assert 0.0 * float(jnp.mean(aux["attend_reg"])) == 0.0  # coefficient 0 → no regulariser
+    # that coefficient 0 removes it from the loss: tests/test_learner.py (attend_reg_coef)
     for kind in ("none", "vdn", "qmix"):
         mixer, params, qs, state, feats = _setup(kind)
         np.testing.assert_array_equal(mixer.apply(params, qs, state, feats)[1]["attend_reg"], 0)

@@ -128,8 +128,11 @@ def test_an_idle_robot_does_not_count_when_hit():
     # robot 1 only turns on the spot (short action), then stays idle while robot 0 drives into it
     env.step_targets({0: (np.array([0.4, 0.0]), 0), 1: (np.array([0.2 - 0.05, 0.0]), 0)})
     obs, _, _, _, info = env.step_targets({1: (np.array([0.2 - 0.05, 0.0]), 0)})
-    while not obs.decide[0]:
+    for _ in range(400):  # robot 0's drive ends at the collision, 144 of robot 1's short steps in
+        if obs.decide[0]:
+            break
         obs, _, _, _, info = env.step_targets({1: (np.array([0.2 - 0.05, 0.0]), 0)})
+    assert obs.decide[0], "robot 0's macro-action never ended"
     assert info["hit_robot"][0]
     assert info["robot_collisions"] == 1
 

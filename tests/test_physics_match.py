@@ -170,21 +170,10 @@ def test_macro_matrix(layout, robot_type):
             assert r.grid_end_kind != "done" or r.within()
 
 
-KNOWN_EPISODE_GAP = (
-    "known mismatch (benchmarks/results/dynamics_match.md): physics counts body contacts as "
-    "robot collisions (the grid: origins < 0.07 m), so collided actions end early and the "
-    "open-loop replay of the grid's actions falls out of step"
-)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(reason=KNOWN_EPISODE_GAP, strict=False)
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_episode_replay_delivers_the_same_cubes(layout):
-    team = ("lifting",) * 4
-    record = M.episode(layout, team, seed=0, max_decisions=1200)
-    assert record.physics_cubes == record.grid_cubes
-    assert abs(record.physics_time_s - record.grid_time_s) <= M.TOL.time_rel * record.grid_time_s
+# Open-loop replay of the grid's actions in physics falls out of step as soon as one action ends
+# differently, so per-episode agreement is tested closed-loop (each simulator's heuristic on its
+# own state) below; the open-loop figures are a measured report
+# (`python -m experiments.check_dynamics`, benchmarks/results/dynamics_match.md).
 
 
 def test_closed_loop_rescue_delivers_the_same_cubes():
@@ -241,8 +230,16 @@ THROW_GAP = (
 @pytest.mark.parametrize(
     "team",
     [
-        pytest.param(P4, marks=pytest.mark.xfail(strict=True, reason=PUSH_GAP), id="4P"),
-        pytest.param(T4, marks=pytest.mark.xfail(strict=True, reason=THROW_GAP), id="4T"),
+        pytest.param(
+            P4,
+            marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=PUSH_GAP),
+            id="4P",
+        ),
+        pytest.param(
+            T4,
+            marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=THROW_GAP),
+            id="4T",
+        ),
     ],
 )
 def test_closed_loop_push_and_throw_teams_deliver_the_same_cubes(team):

@@ -252,18 +252,14 @@ def test_done_alignment_terminal_flag(fake):
     assert not np.isclose(_loss_and_grads(tr, params, shifted)[0], l_term)
 
 
-def test_done_alignment_rnn_reset(fake):
+def test_done_alignment_rnn_reset():
     """The GRU resets on the pre-step flag: Q from t = 3 equals a fresh unroll from t = 3."""
-    tr, params = fake
     ep = _episodes(jax.random.key(4), end=T, terminal=False)
     reset3 = ep.replace(reset=ep.reset.at[:, 3].set(True))
-    q = sequence.unroll_q(tr, params["agents"], reset3)
     tail = jax.tree.map(lambda x: x[:, 3:] if x.ndim > 1 else x, ep)
     tail = tail.replace(reset=tail.reset.at[:, 0].set(True))
-    q_tail = sequence.unroll_q(tr, params["agents"], tail)
     # the last-action input at t = 3 is a_2 in the full sequence but "none" in the tail:
-    # compare the recurrent part only through Q with the last-action input switched off
-    del q, q_tail
+    # compare the recurrent part through Q with the last-action input switched off
     tr2 = _fake_trainer(network__obs_last_action=False)
     p2 = sequence.init_params(tr2, jax.random.key(5))
     q = sequence.unroll_q(tr2, p2["agents"], reset3)

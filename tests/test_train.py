@@ -459,7 +459,7 @@ def test_records_from_the_loop(single_runs):
     # held observations: next_obs of j is obs of j+1 except across an episode end
     ends = rec.terminal[:-1]
     np.testing.assert_array_equal(rec.next_obs[:-1][~ends], rec.obs[1:][~ends])
-    assert (rec.dur >= 0).all() and (rec.dur <= 3).all()
+    assert (rec.dur >= 1).all() and (rec.dur <= 3).all()  # the toy env: 1-3 steps per record
     assert rec.done_next[rec.terminal].all(), "episode ends close every macro-action"
     # bootstrap_on_truncation=False: every episode end is terminal, and only those
     assert int(rec.terminal.sum()) == int(np.asarray(metrics.episodes).sum()) > 0

@@ -534,3 +534,44 @@ def test_every_input_feature_stays_in_its_range_under_random_and_scripted_play(m
     teams = slice(n_units * u, n_units * (u + 1))
     np.testing.assert_array_equal(s[:, teams], rs[:, teams])
     assert outs.won[1::2].any() or map_name != "3m"  # the scripted 3m team can win
+
+
+# ------------------------------------------------------------------------------ QMIX stability
+
+
+def _short_run_loss(env: SmaxEnv, algo: str, steps: int) -> float:
+    """Mean TD loss of the learning iterations of a ``steps``-step run (SMAC preset, batch 32)."""
+    cfg = preset(algo, task="smac", replay__batch_size=32)
+    settings = sequence.LoopSettings(n_envs=8, capacity=256, epsilon_anneal_steps=steps)
+    tr = sequence.build_trainer(cfg, env, settings)
+    runner = sequence.init_runner(tr, jax.random.key(0))
+    _, m = jax.jit(lambda r: sequence.train_until(tr, r, np.int32(steps)))(runner)
+    return float(m["loss"])
+
+
+def test_qmix_td_loss_stays_within_ten_times_vdns_on_a_short_3m_run(env3m):
+    """With SMAX's unbounded cooldown in the state, QMIX's hypernetworks scaled Q_tot far
+    beyond the returns and its TD loss ran away; on the bounded state it learns like VDN."""
+    vdn = _short_run_loss(env3m, "vdn", 6000)
+    qmix = _short_run_loss(env3m, "qmix", 6000)
+    assert np.isfinite([vdn, qmix]).all() and vdn > 0
+    assert qmix < 10 * vdn, (qmix, vdn)
+
+
+def test_qmix_starts_near_vdns_scale_on_random_play_states(env3m):
+    """At initialisation Σ_i ∂Q_tot/∂q_i is 1-3 per agent (VDN: exactly 1) on the states of
+    random 3m episodes, and the state bias stays below the episode return's bound of 2."""
+    settings = sequence.LoopSettings(n_envs=8, capacity=256)
+    tr = sequence.build_trainer(preset("qmix", task="smac"), env3m, settings)
+    params = sequence.init_params(tr, jax.random.key(1))
+    ep = jax.jit(lambda k: sequence.collect(tr, params, k, 1.0, 16))(jax.random.key(2))
+    filled = np.asarray(ep.filled).astype(bool)
+    states = jnp.asarray(np.asarray(ep.state)[:, :-1][filled])
+    feats = jnp.asarray(np.asarray(ep.features)[:, :-1][filled])
+    q0 = jnp.zeros((states.shape[0], env3m.n_agents))
+    for seed in range(3):
+        mixer = sequence.init_params(tr, jax.random.key(100 + seed))["mixer"]
+        q_tot = lambda q, p=mixer: tr.mixer.apply(p, q, states, feats)[0]  # noqa: E731
+        gain = np.asarray(jax.grad(lambda q: q_tot(q).sum())(q0).sum(axis=1))
+        assert 1.0 < gain.mean() / env3m.n_agents < 3.0, gain.mean()
+        assert float(jnp.abs(q_tot(q0)).max()) < 2.0

@@ -9,6 +9,10 @@ the logits' spread over agents.
 
 Q_tot = c(s) + Σ_i k_i Q_i, so with k_i ≈ 0.02 a change of Q_i moves Q_tot fifty times less
 than in VDN (k_i = 1), and the TD error is fitted by c(s) instead.
+
+``--smax MAP[,MAP...]`` measures QMIX at initialisation on SMAX instead: over the states of 16
+random-play episodes and 4 initialisations, the gain Σ_i ∂Q_tot/∂q_i (VDN: N) and |Q_tot| at
+q = 0 (the state's bias; returns are at most 2).
 """
 
 from __future__ import annotations
@@ -104,13 +108,57 @@ def trained(run: Path) -> None:
     print(_line(f"{run} (512 of {n} records)", mixer_figures(r.learner, batch)))
 
 
+def qmix_gain_at_init(map_name: str, inits: int = 4) -> dict[str, float]:
+    """QMIX's Σ_i ∂Q_tot/∂q_i and |Q_tot(q = 0)| at initialisation on random-play states."""
+    from qrainbow_jax import sequence
+    from qrainbow_jax.config import preset
+    from qrainbow_jax.smax import make_env
+
+    env = make_env(map_name)
+    settings = sequence.LoopSettings(n_envs=8, capacity=256)
+    tr = sequence.build_trainer(preset("qmix", task="smac"), env, settings)
+    params = sequence.init_params(tr, jax.random.key(1))
+    ep = jax.jit(lambda k: sequence.collect(tr, params, k, 1.0, 16))(jax.random.key(2))
+    filled = np.asarray(ep.filled).astype(bool)
+    states = jnp.asarray(np.asarray(ep.state)[:, :-1][filled])
+    feats = jnp.asarray(np.asarray(ep.features)[:, :-1][filled])
+    q0 = jnp.zeros((states.shape[0], env.n_agents))
+    gains, biases = [], []
+    for seed in range(inits):
+        mixer = sequence.init_params(tr, jax.random.key(100 + seed))["mixer"]
+
+        def q_tot(q, p=mixer):
+            return tr.mixer.apply(p, q, states, feats)[0]
+
+        gains.append(np.asarray(jax.grad(lambda q: q_tot(q).sum())(q0).sum(axis=1)))
+        biases.append(np.abs(np.asarray(q_tot(q0))))
+    g, b = np.concatenate(gains), np.concatenate(biases)
+    return {
+        "n_agents": env.n_agents,
+        "states": int(states.shape[0]),
+        "gain_mean": float(g.mean()),
+        "gain_p10": float(np.percentile(g, 10)),
+        "gain_p90": float(np.percentile(g, 90)),
+        "bias_abs_mean": float(b.mean()),
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="4L-SmallEmpty")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--run", type=Path, default=None, help="a run directory to inspect instead")
+    ap.add_argument("--smax", default=None, help="SMAX maps (comma-separated): QMIX at init")
     args = ap.parse_args(argv)
-    if args.run is not None:
+    if args.smax is not None:
+        for map_name in args.smax.split(","):
+            f = qmix_gain_at_init(map_name)
+            print(
+                f"{map_name} (N = {f['n_agents']}, {f['states']} states): QMIX gain "
+                f"Σ∂Q_tot/∂q_i {f['gain_mean']:.2f} (p10 {f['gain_p10']:.2f}, p90 "
+                f"{f['gain_p90']:.2f}; VDN {f['n_agents']}) | |Q_tot(0)| {f['bias_abs_mean']:.3f}"
+            )
+    elif args.run is not None:
         trained(args.run)
     else:
         at_init(args.scenario, args.seeds)

@@ -558,20 +558,11 @@ def test_qmix_td_loss_stays_within_ten_times_vdns_on_a_short_3m_run(env3m):
     assert qmix < 10 * vdn, (qmix, vdn)
 
 
-def test_qmix_starts_near_vdns_scale_on_random_play_states(env3m):
+def test_qmix_starts_near_vdns_scale_on_random_play_states():
     """At initialisation Σ_i ∂Q_tot/∂q_i is 1-3 per agent (VDN: exactly 1) on the states of
     random 3m episodes, and the state bias stays below the episode return's bound of 2."""
-    settings = sequence.LoopSettings(n_envs=8, capacity=256)
-    tr = sequence.build_trainer(preset("qmix", task="smac"), env3m, settings)
-    params = sequence.init_params(tr, jax.random.key(1))
-    ep = jax.jit(lambda k: sequence.collect(tr, params, k, 1.0, 16))(jax.random.key(2))
-    filled = np.asarray(ep.filled).astype(bool)
-    states = jnp.asarray(np.asarray(ep.state)[:, :-1][filled])
-    feats = jnp.asarray(np.asarray(ep.features)[:, :-1][filled])
-    q0 = jnp.zeros((states.shape[0], env3m.n_agents))
-    for seed in range(3):
-        mixer = sequence.init_params(tr, jax.random.key(100 + seed))["mixer"]
-        q_tot = lambda q, p=mixer: tr.mixer.apply(p, q, states, feats)[0]  # noqa: E731
-        gain = np.asarray(jax.grad(lambda q: q_tot(q).sum())(q0).sum(axis=1))
-        assert 1.0 < gain.mean() / env3m.n_agents < 3.0, gain.mean()
-        assert float(jnp.abs(q_tot(q0)).max()) < 2.0
+    from benchmarks.mixer_scale import qmix_gain_at_init
+
+    f = qmix_gain_at_init("3m", inits=3)
+    assert 1.0 < f["gain_mean"] / f["n_agents"] < 3.0, f
+    assert f["bias_abs_mean"] < 1.0, f

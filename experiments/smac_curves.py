@@ -28,6 +28,7 @@ protocol (``--steps 2000000 --eval-every 10000 --eval-episodes 32 --batch 128``)
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import pickle
@@ -100,6 +101,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="only redraw the figure and table from OUT/smax_winrates.json",
     )
     args = p.parse_args(argv)
+    problem = _problem(args)  # the values as given, before --quick replaces some of them
+    if problem is not None:
+        p.error(problem)  # exit status 2, before anything is written
     if args.quick:
         args.maps = args.maps or ["3m"]
         args.algos = args.algos or ["qrainbow"]
@@ -111,22 +115,38 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.maps = args.maps or list(MAPS)
     args.algos = args.algos or list(ALGOS)
     args.stop_at = min(args.stop_at or args.steps, args.steps)
-    _validate(args)
     return args
 
 
-def _validate(args: argparse.Namespace) -> None:
+_AT_LEAST_ONE = (
+    "seeds",
+    "steps",
+    "eval_every",
+    "eval_episodes",
+    "envs",
+    "batch",
+    "buffer",
+    "target_episodes",
+    "time_buckets",
+)
+
+
+def _problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the options (None: nothing). ``--stop-at`` and ``--eps-anneal`` may
+    be left out (no early stop; the default schedule) but not set below 1."""
     from qrainbow_jax.smax import MAPS as SMAX_MAPS
 
-    for m in args.maps:
+    for m in args.maps or ():
         if m not in SMAX_MAPS:
-            raise SystemExit(f"--maps: {m!r} is not a SMAX map; allowed: {list(SMAX_MAPS)}")
-    for a in args.algos:
+            return f"--maps: {m!r} is not a SMAX map; allowed: {list(SMAX_MAPS)}"
+    for a in args.algos or ():
         if a not in ALGOS:
-            raise SystemExit(f"--algos: {a!r} is not one of {list(ALGOS)}")
-    for f in ("seeds", "steps", "eval_every", "eval_episodes", "envs", "batch", "buffer"):
-        if getattr(args, f) < 1:
-            raise SystemExit(f"--{f.replace('_', '-')}={getattr(args, f)} must be >= 1")
+            return f"--algos: {a!r} is not one of {list(ALGOS)}"
+    for f in _AT_LEAST_ONE + ("stop_at", "eps_anneal"):
+        value = getattr(args, f)
+        if value is not None and value < 1:
+            return f"--{f.replace('_', '-')}={value}: must be an integer >= 1"
+    return None
 
 
 def _setup_jax() -> None:
@@ -172,12 +192,32 @@ def _ckpt_path(args, map_name: str, algo: str) -> Path:
     return args.out / "checkpoints" / f"{map_name}__{algo}.pkl"
 
 
+_CKPT_MAGIC = b"qrainbow-smax-ckpt-1\n"
+
+
 def _save(path: Path, payload: dict) -> None:
+    """Write ``payload`` atomically as magic line + SHA-256 of the pickle + the pickle."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    data = pickle.dumps(payload)
     tmp = path.with_suffix(".tmp")
     with open(tmp, "wb") as f:
-        pickle.dump(payload, f)
+        f.write(_CKPT_MAGIC + hashlib.sha256(data).digest() + data)
     os.replace(tmp, path)
+
+
+def _load(path: Path) -> dict:
+    """The payload :func:`_save` wrote; SystemExit naming the file if it is damaged (its
+    checksum does not match) or not one of these checkpoints, before anything is unpickled."""
+    raw = path.read_bytes()
+    n = len(_CKPT_MAGIC)
+    head, digest, data = raw[:n], raw[n : n + 32], raw[n + 32 :]
+    if head != _CKPT_MAGIC:
+        raise SystemExit(f"{path}: not a smac_curves checkpoint; delete it to start the run over")
+    if hashlib.sha256(data).digest() != digest:
+        raise SystemExit(
+            f"{path}: damaged checkpoint (checksum mismatch); delete it to start the run over"
+        )
+    return pickle.loads(data)
 
 
 def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
@@ -203,8 +243,7 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
     path = _ckpt_path(args, map_name, algo)
     ck = None
     if args.resume and path.exists():
-        with open(path, "rb") as f:
-            ck = pickle.load(f)
+        ck = _load(path)
     if ck is not None and ck["seeds"] == args.seeds:
         keys = jax.random.split(jax.random.key(args.seed), args.seeds)
         fresh = jax.vmap(partial(sequence.init_runner, trainer))(keys)

@@ -412,6 +412,43 @@ def test_trainer_rejects_unsupported_config(env3m):
 # ------------------------------------------------------------------------------ the command
 
 
+@pytest.mark.parametrize(
+    "flag,value",
+    [
+        ("--target-episodes", "0"),
+        ("--time-buckets", "0"),
+        ("--eps-anneal", "-3"),
+        ("--stop-at", "-10"),
+        ("--stop-at", "0"),
+        ("--steps", "0"),
+    ],
+)
+def test_smac_curves_rejects_bad_values_before_writing(tmp_path, capsys, flag, value):
+    from experiments import smac_curves
+
+    with pytest.raises(SystemExit) as err:
+        smac_curves.main(["--quick", "--out", str(tmp_path / "out"), flag, value])
+    assert err.value.code == 2
+    assert f"{flag}={value}: must be an integer >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_damaged_smac_checkpoint_is_refused_before_unpickling(tmp_path):
+    from experiments import smac_curves
+
+    path = tmp_path / "checkpoints" / "3m__vdn.pkl"
+    smac_curves._save(path, {"points": [1, 2, 3], "seeds": 2})
+    assert smac_curves._load(path) == {"points": [1, 2, 3], "seeds": 2}
+    raw = bytearray(path.read_bytes())
+    raw[-3] ^= 0xFF  # one flipped byte in the pickle
+    path.write_bytes(bytes(raw))
+    with pytest.raises(SystemExit, match="damaged checkpoint"):
+        smac_curves._load(path)
+    path.write_bytes(pickle.dumps({"points": []}))  # an old-style bare pickle
+    with pytest.raises(SystemExit, match="not a smac_curves checkpoint"):
+        smac_curves._load(path)
+
+
 @pytest.mark.slow  # ~80 s cold (three runs of the command); also `make smac-quick`
 def test_smac_curves_quick(tmp_path):
     from experiments import smac_curves
@@ -419,8 +456,7 @@ def test_smac_curves_quick(tmp_path):
     first = smac_curves.main(["--quick", "--out", str(tmp_path), "--stop-at", "100"])
     assert first["runs"]["3m"]["qrainbow"]["stopped_at"] == 100
     ckpt = tmp_path / "checkpoints" / "3m__qrainbow.pkl"
-    with open(ckpt, "rb") as f:
-        assert pickle.load(f)["replay"] is False  # no replay buffers by default (size)
+    assert smac_curves._load(ckpt)["replay"] is False  # no replay buffers by default (size)
     # resumes from the checkpoint (params, optimiser, keys; the buffer refills from empty)
     res = smac_curves.main(["--quick", "--out", str(tmp_path), "--resume"])
     rec = res["runs"]["3m"]["qrainbow"]

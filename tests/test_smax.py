@@ -85,8 +85,18 @@ def test_dead_agents_and_unavailable_actions(rollouts, env3m):
     assert np.all(obs.features[dead] == 0.0)  # a dead unit's world-state rows are zero
     live = obs.alive
     assert np.all(obs.avail[live][:, :5].sum(-1) >= 1)
-    # attack actions only where an enemy is in range: never all attack actions for everyone
-    assert not obs.avail[..., 5:].all()
+    # attack action 5 + j exactly where enemy j is alive and within the agent's attack range,
+    # recomputed from the world state (health fraction, position / map size per unit row)
+    n, m, u = env3m.n_agents, env3m.n_enemies, env3m.unit_dim
+    units = obs.state[..., : (n + m) * u].reshape(*obs.state.shape[:2], n + m, u)
+    size = np.array([env3m.env.map_width, env3m.env.map_height])
+    pos, alive = units[..., 1:3] * size, units[..., 0] > 0
+    dist = np.linalg.norm(pos[..., :n, None, :] - pos[..., None, n:, :], axis=-1)  # [E,T,N,M]
+    attack_range = float(env3m.env.unit_type_attack_ranges[0])  # 3m: marines only
+    expected = (dist < attack_range) & alive[..., None, n:] & alive[..., :n, None]
+    clear = np.abs(dist - attack_range) > 1e-3  # leave out pairs on the boundary (rounding)
+    np.testing.assert_array_equal(obs.avail[..., 5:][clear], expected[clear])
+    assert expected[clear].any() and not expected[clear].all()  # both cases occur
 
 
 def test_win_flag_and_termination(rollouts, env3m):

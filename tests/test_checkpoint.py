@@ -7,7 +7,11 @@ buffer and counters in its runner state, so a resume that lost any of them would
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -208,3 +212,64 @@ def test_real_trainer_resume_equals_uninterrupted(tmp_path):
     assert rc == 130
     assert cli.main(["--resume", str(cut), "--no-progress"], backend=backend) == 0
     assert deterministic(cut) == deterministic(full)
+
+
+# ------------------------------------------------------------------ real kills (SIGKILL)
+
+_KILL_DRIVER = """
+import json, os, signal, sys
+from experiments import checkpoint, fake_trainer, train
+argv, chunk, stage = json.loads(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
+hook = None
+if stage == "writing":  # inside checkpoint.save: the arrays are written, the manifest is not
+    write_manifest = checkpoint.write_manifest
+    def manifest(step_dir):
+        if step_dir.name.endswith(checkpoint.step_name(chunk)):
+            die()
+        return write_manifest(step_dir)
+    checkpoint.write_manifest = manifest
+else:
+    def hook(c, s):
+        if (c, s) == (chunk, stage):
+            die()
+train.main(argv, backend=fake_trainer, on_chunk=hook)
+"""
+
+
+def _killed_run(root: Path, chunk: int, stage: str) -> None:
+    """``experiments.train`` (test double) in a subprocess that SIGKILLs itself at ``chunk``."""
+    repo = Path(__file__).parents[1]
+    argv = [*BASE, "--out", str(root)]
+    cmd = [sys.executable, "-c", _KILL_DRIVER, json.dumps(argv), str(chunk), stage]
+    env = dict(os.environ, PYTHONPATH=str(repo))
+    proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+
+
+@pytest.mark.parametrize(("chunk", "stage"), [(3, "logged"), (4, "writing")])
+def test_sigkilled_run_resumes_to_the_uninterrupted_metrics(
+    uninterrupted, tmp_path, capsys, chunk, stage
+):
+    """Killed between chunks (chunk 3 logged, its checkpoint not due) or while chunk 4's
+    checkpoint is being written: the resume starts from chunk 2's checkpoint, cuts the logs
+    back to it, and ends with the metrics of a run that was never interrupted."""
+    root = tmp_path / "run"
+    _killed_run(root, chunk, stage)
+    assert json.loads((root / "status.json").read_text())["state"] != "finished"
+    assert cli.main(["--resume", str(root), "--no-progress"], backend=fake_trainer) == 0
+    err = capsys.readouterr().err
+    assert "resuming from" in err and "chunk_000002 (chunk 2)" in err, err
+    assert deterministic(root) == deterministic(uninterrupted)
+    assert not list((root / "checkpoints").glob(".tmp-*"))
+
+
+def test_sigkilled_before_any_checkpoint_restarts_cleanly_and_says_so(
+    uninterrupted, tmp_path, capsys
+):
+    root = tmp_path / "run"
+    _killed_run(root, 2, "writing")  # the first checkpoint (chunk 2) never completes
+    assert cli.main(["--resume", str(root), "--no-progress"], backend=fake_trainer) == 0
+    assert "no complete checkpoint" in capsys.readouterr().err
+    assert deterministic(root) == deterministic(uninterrupted)

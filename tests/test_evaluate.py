@@ -156,3 +156,55 @@ def test_real_env_smoke():
     short = evaluate.evaluate(env, policies.scripted_policy, key, 2, max_macro_steps=5)
     assert short.capped.all() and not (short.terminated | short.truncated).any()
     assert (short.cubes_delivered < 10).all() and (short.time_cost_s < res.time_cost_s).all()
+
+
+# ------------------------------------------------------------------ the trainer's evaluation
+
+
+@struct.dataclass
+class _AgentObs:
+    local: jax.Array  # f32[N, 3]
+    decide: jax.Array
+    action_mask: jax.Array
+
+
+class _FakeAgentEnv(_FakeEnv):
+    """``_FakeEnv`` with the local observations a team network reads."""
+
+    def _obs(self):
+        return _AgentObs(jnp.zeros((2, 3)), jnp.ones(2, bool), jnp.ones((2, 4), bool))
+
+
+def test_trainer_evaluation_keeps_each_episodes_last_counters_and_freezes_them():
+    """``qrainbow_jax.evaluation.evaluate_policy`` (every final-evaluation number): each
+    episode's counters are those of the step that ended it, although the env auto-resets and
+    the loop runs on until the longest episode ends; a cap leaves the counters of its step."""
+    from qrainbow_jax import evaluation
+    from qrainbow_jax.networks import MLPAgent
+
+    env, net = _FakeAgentEnv(), MLPAgent(4, hidden_dim=8)
+    params = net.init(jax.random.key(0), jnp.zeros((2, 3)))
+    key = jax.random.key(5)
+
+    def run(n, max_steps):
+        return jax.jit(
+            lambda k: evaluation.evaluate_policy(
+                k, params, env, env.default_params, net, n, 0.0, max_steps
+            )
+        )(key)
+
+    res = run(6, 50)
+    k_reset = jax.random.split(key)[0]
+    limits = np.array([int(env.reset(k, None)[1].limit) for k in jax.random.split(k_reset, 6)])
+    assert len(set(limits)) > 1  # episodes of different lengths: the early ones must freeze
+    np.testing.assert_allclose(res.time_cost, 0.25 * limits)
+    np.testing.assert_array_equal(res.cubes_delivered, limits // 2)
+    np.testing.assert_array_equal(res.robot_collisions, limits // 3)
+    np.testing.assert_array_equal(res.decisions, 2 * limits)
+    np.testing.assert_allclose(res.ret, 0.5 * limits)
+    assert np.asarray(res.terminated).all() and not np.asarray(res.capped).any()
+    capped = run(6, 3)  # every episode lasts >= 3 steps: a cap of 3 ends only the 3-step ones
+    np.testing.assert_array_equal(capped.capped, limits > 3)
+    np.testing.assert_allclose(capped.time_cost, 0.25 * 3)
+    summary = evaluation.summarise(res)
+    assert summary["cubes_delivered"]["mean"] == pytest.approx(np.mean(limits // 2))

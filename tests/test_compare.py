@@ -98,3 +98,51 @@ def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_p
     assert json.loads(out.with_suffix(".json").read_text()) == result
     # another budget in the same run directories is refused, not mixed in
     assert compare.main([*argv[:5], "61", *argv[6:]]) == compare.EXIT_BAD_OPTIONS
+
+
+# the front door on the real grid-world trainer: the same program as the comparison above
+# (2 seeds, 60 decisions, chunks of 4), so it reuses that compile
+_REAL = ["--scenario", "4L-SmallEmpty", "--seeds", "2", "--steps", "60", "--chunk", "4",
+         "--eval-every", "0", "--eval-episodes", "2", "--baseline-episodes", "2",
+         "--checkpoint-every", "1", "--no-progress"]  # fmt: skip
+
+
+_WALL = ("wall_s", "steps_per_s")
+
+
+class _Interrupted(KeyboardInterrupt):
+    """Raised from the chunk hook: the run stops there, as at Ctrl-C."""
+
+
+def _metrics(root: Path) -> dict:
+    out = {}
+    for p in sorted((root / "metrics").glob("*.jsonl")):
+        rows = [json.loads(x) for x in p.read_text().splitlines()]
+        out[p.name] = [
+            {k: v for k, v in r.items() if k not in ("wall_s", "steps_per_s")} for r in rows
+        ]
+    final = json.loads((root / "final_eval.json").read_text())
+    out["final"] = [final["members"], final["pooled"]]
+    return out
+
+
+def test_the_real_trainer_resumes_to_the_same_run_and_stops_on_a_nonfinite_loss(tmp_path, capsys):
+    from experiments import train
+
+    full, part, bad = tmp_path / "full", tmp_path / "part", tmp_path / "nan"
+    assert train.main([*_REAL, "--out", str(full)]) == 0
+
+    def stop_after_first_checkpoint(chunk: int, stage: str) -> None:
+        if (chunk, stage) == (1, "saved"):
+            raise _Interrupted
+
+    rc = train.main([*_REAL, "--out", str(part)], on_chunk=stop_after_first_checkpoint)
+    assert rc == train.EXIT_INTERRUPTED
+    assert train.main(["--resume", str(part), "--no-progress"]) == 0
+    assert "resuming from" in capsys.readouterr().err
+    assert _metrics(part) == _metrics(full)
+    # lr = 1e30 overflows the first updates: exit 3, the run is marked failed
+    assert train.main([*_REAL, "--set", "lr=1e30", "--out", str(bad)]) == train.EXIT_NONFINITE
+    assert "non-finite loss" in capsys.readouterr().err
+    status = json.loads((bad / "status.json").read_text())
+    assert (status["state"], status["reason"]) == ("failed", "nonfinite")

@@ -83,3 +83,26 @@ def test_variant_counts():
         "SmallEmpty": 1, "SmallDivider": 5, "LargeEmpty": 1, "LargeDoors": 15,
         "LargeTunnels": 9, "LargeRooms": 9,
     }  # fmt: skip
+
+
+def test_receptacle_field_against_hand_computed_shortest_paths():
+    """8-connected paths (0.1 m straight, 0.1·99/70 m diagonal at 10 cells/m) to R on a drawn
+    map; the walled-off right column is unreachable and gets the field's maximum."""
+    rows = ["....#.", ".##.#.", "..R.#.", "....#."]
+    obstacle = np.array([[c == "#" for c in r] for r in rows])
+    free = ~obstacle
+    field = T.receptacle_field(T.all_pairs(free), T.nearest_free(free), free, (2, 2), res=10)
+    field = field.reshape(4, 6)
+    s, d = 0.1, 0.1 * 99 / 70  # one straight and one diagonal step
+    by_hand = {
+        (2, 2): 0.0,
+        (2, 0): 2 * s,  # two cells left
+        (0, 3): s + d,  # down to (1, 3), then diagonally to R
+        (0, 2): 2 * d,  # round the wall's right end: (1, 3), then R
+        (0, 0): s + d + s,  # down, diagonally past the wall's left end, right
+        (0, 1): s + 2 * d,  # the farthest reachable cell: right, then two diagonals
+        (3, 0): d + s,
+    }
+    for cell, metres in by_hand.items():
+        assert field[cell] == pytest.approx(metres, abs=1e-5), cell
+    np.testing.assert_allclose(field[:, 5], by_hand[(0, 1)], atol=1e-5)

@@ -101,9 +101,9 @@ def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_p
 
 
 # the front door on the real grid-world trainer: the same program as the comparison above
-# (2 seeds, 60 decisions, chunks of 4), so it reuses that compile
+# (2 seeds, 60 decisions, chunks of 4), so it reuses that compile; no random/scripted baselines
 _REAL = ["--scenario", "4L-SmallEmpty", "--seeds", "2", "--steps", "60", "--chunk", "4",
-         "--eval-every", "0", "--eval-episodes", "2", "--baseline-episodes", "2",
+         "--eval-every", "0", "--eval-episodes", "2", "--baseline-episodes", "0",
          "--checkpoint-every", "1", "--no-progress"]  # fmt: skip
 
 

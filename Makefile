@@ -4,6 +4,8 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# package extras installed into .venv; `make venv EXTRAS=dev,smax,gpu` adds jax's CUDA 12 wheels
+EXTRAS ?= dev,smax
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 
 # A python3.12 that runs (a pyenv shim may exist without the version being active), else python3.
@@ -21,7 +23,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(BASE_PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev,smax]'
+	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
 	@touch $(STAMP)
 
 # Two workers (one per core), whole files per worker so module fixtures compile once.

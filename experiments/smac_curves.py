@@ -45,6 +45,7 @@ from experiments import stats
 BOOTSTRAP_RESAMPLES = 2000  # per interval of the results tables
 
 ALGOS = ("qrainbow", "qatten", "qmix", "vdn")
+EXIT_NONFINITE = 3  # a loss went NaN or inf (the grid-world trainer's status too)
 SEED_AXIS = "seed"  # the vmap axis over seeds (sequence.train_until: seed_axis)
 MAPS = ("3s5z", "3s_vs_5z", "5m_vs_6m", "3m")
 PAPER_MAP = {"3m": "2s_vs_1sc", "3s5z": "3s5z", "3s_vs_5z": "3s_vs_5z", "5m_vs_6m": "5m_vs_6m"}
@@ -84,6 +85,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="unroll lengths the learner picks from (T/k .. T; 1 = always the full T)",
     )
     p.add_argument("--agent", choices=("gru", "mlp"), default="gru")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a learner override for every algorithm (lr=5e-4, gamma=0.99, per=off); repeatable",
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed (seed k uses base + k)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--resume", action="store_true")
@@ -146,6 +154,18 @@ def _problem(args: argparse.Namespace) -> str | None:
         value = getattr(args, f)
         if value is not None and value < 1:
             return f"--{f.replace('_', '-')}={value}: must be an integer >= 1"
+    return _override_problem(args.set, args.algos or ALGOS)
+
+
+def _override_problem(items: list[str], algos) -> str | None:
+    """What is wrong with the ``--set`` items for any of ``algos`` (None: nothing)."""
+    from qrainbow_jax.config import preset, with_overrides
+
+    for a in algos:
+        try:
+            with_overrides(preset(a, task="smac"), *items)
+        except (ValueError, TypeError) as e:
+            return f"--set {' '.join(items)!r} for {a}: {e}"
     return None
 
 
@@ -163,7 +183,7 @@ def _setup_jax() -> None:
 def build(args: argparse.Namespace, map_name: str, algo: str):
     """(trainer, hyper-params) for one (map, algo) under ``args``."""
     from qrainbow_jax import sequence
-    from qrainbow_jax.config import preset
+    from qrainbow_jax.config import preset, with_overrides
     from qrainbow_jax.smax import make_env
 
     env = make_env(map_name)
@@ -174,6 +194,7 @@ def build(args: argparse.Namespace, map_name: str, algo: str):
         replay__batch_size=args.batch,
         target_period=args.target_episodes,
     )
+    cfg = with_overrides(cfg, *args.set)
     # no more slots than episodes of >= 20 steps fit in the budget (FIFO beyond that)
     capacity = max(args.batch, args.envs, min(args.buffer, args.steps // 20 + args.envs))
     anneal = args.eps_anneal or max(1, min(100_000, args.steps // 2))
@@ -225,17 +246,16 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
     import jax
 
     from qrainbow_jax import sequence
+    from qrainbow_jax.learner import HyperParams
 
     trainer = build(args, map_name, algo)
+    hp = HyperParams.from_config(trainer.cfg)  # an argument: lr=... reuses the compiled program
     step = jax.jit(
         jax.vmap(
-            partial(
-                sequence.train_and_evaluate,
-                trainer,
-                n_test=args.eval_episodes,
-                seed_axis=SEED_AXIS,
+            lambda runner, target, hp: sequence.train_and_evaluate(
+                trainer, runner, target, args.eval_episodes, hp, seed_axis=SEED_AXIS
             ),
-            in_axes=(0, None),
+            in_axes=(0, None, None),
             axis_name=SEED_AXIS,
         ),
         donate_argnums=0,
@@ -260,7 +280,7 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
         points, wall, compile_s = [], 0.0, None
     if compile_s is None:
         t0 = time.perf_counter()
-        step_c = step.lower(runner, np.int32(0)).compile()
+        step_c = step.lower(runner, np.int32(0), hp).compile()
         compile_s = time.perf_counter() - t0
     else:
         step_c = step
@@ -268,11 +288,12 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
     while done < args.stop_at:
         target = min(args.stop_at, (done // args.eval_every + 1) * args.eval_every)
         t0 = time.perf_counter()
-        runner, m = step_c(runner, np.int32(target))
+        runner, m = step_c(runner, np.int32(target), hp)
         m = jax.device_get(m)
         wall += time.perf_counter() - t0
         steps = np.asarray(runner.env_steps)
         done = int(steps.min())
+        _stop_if_diverged(m, map_name, algo, args, done, path)
         points.append(_point(steps, m))
         print(
             f"[{map_name}/{algo}] steps {done} test win {np.mean(m['test_win_rate']):.2f} "
@@ -283,6 +304,24 @@ def run_one(args: argparse.Namespace, map_name: str, algo: str) -> dict:
         payload = dict(runner=_pack(saved), points=points, train_wall_s=wall)
         _save(path, dict(payload, compile_s=compile_s, seeds=args.seeds, replay=args.ckpt_replay))
     return _record(args, points, wall, compile_s, runner)
+
+
+def _stop_if_diverged(m: dict, map_name: str, algo: str, args, done: int, path: Path) -> None:
+    """Exit with status 3, before saving anything of this stretch, when any seed's loss was
+    NaN or inf; the checkpoint on disk (if any) is the last good one."""
+    bad = np.flatnonzero(np.asarray(m["nonfinite_updates"]) > 0)
+    if bad.size == 0:
+        return
+    seeds = [args.seed + int(k) for k in bad]
+    good = path if path.exists() else "none (no checkpoint was saved yet)"
+    print(
+        f"error: [{map_name}/{algo}] non-finite loss (NaN or inf) for seed(s) {seeds} in the "
+        f"stretch ending at {done} env steps; the run is stopped and this stretch was not "
+        f"saved; last good checkpoint: {good}",
+        file=sys.stderr,
+        flush=True,
+    )
+    raise SystemExit(EXIT_NONFINITE)
 
 
 def _is_key(x) -> bool:
@@ -327,6 +366,7 @@ def _point(steps: np.ndarray, m: dict) -> dict:
         "test_win_rate": np.asarray(m["test_win_rate"]).tolist(),
         "test_return": np.asarray(m["test_return"]).tolist(),
         "loss": np.asarray(m["loss"]).tolist(),
+        "updates": np.asarray(m["updates"]).tolist(),
         "epsilon": np.asarray(m["epsilon"]).tolist(),
     }
 
@@ -486,6 +526,7 @@ def main(argv: list[str] | None = None) -> dict:
         "eps_anneal": args.eps_anneal or max(1, min(100_000, args.steps // 2)),
         "agent": args.agent,
         "time_buckets": args.time_buckets,
+        "set": args.set,
     }
     results["command"] = "python -m experiments.smac_curves " + " ".join(argv or sys.argv[1:])
     results["machine"] = f"{platform.machine()} {os.cpu_count()} CPUs, {platform.python_version()}"

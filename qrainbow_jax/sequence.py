@@ -727,7 +727,16 @@ def train_iteration(
         updates=runner.updates + ready.astype(jnp.int32),
     )
     metrics = dict(m, epsilon=eps, train_win=jnp.mean(episodes.won.astype(jnp.float32)))
-    return runner, jax.tree.map(lambda x: jnp.where(ready, x, jnp.nan), metrics)
+    metrics["learned"] = ready.astype(jnp.float32)
+    metrics["nonfinite"] = (ready & ~jnp.isfinite(m["loss"])).astype(jnp.float32)
+    return runner, metrics
+
+
+def _masked_means(sums: dict, learned, nonfinite) -> dict:
+    """Per-update means of the logged metrics (NaN only when nothing learned), plus the
+    number of updates and of updates whose loss was not finite."""
+    out = {k: sums[k] / jnp.where(learned > 0, learned, jnp.nan) for k in _LOGGED}
+    return dict(out, updates=learned, nonfinite_updates=nonfinite)
 
 
 def train_chunk(
@@ -737,7 +746,9 @@ def train_chunk(
     hp: HyperParams | None = None,
     seed_axis: str | None = None,
 ):
-    """``n_iters`` iterations under ``lax.scan``. -> (runner, metrics averaged over the chunk).
+    """``n_iters`` iterations under ``lax.scan``. -> (runner, metrics): the logged metrics
+    averaged over the chunk's updates (NaN when none learned), ``updates`` and
+    ``nonfinite_updates`` (updates whose loss was NaN or inf: the run has diverged).
 
     ``hp`` defaults to ``HyperParams.from_config``; ``target_period`` counts EPISODES here
     (PyMARL2's ``target_update_interval: 200`` episodes).
@@ -748,7 +759,9 @@ def train_chunk(
         return train_iteration(trainer, r, hp, seed_axis)
 
     runner, ms = jax.lax.scan(body, runner, None, length=n_iters)
-    return runner, jax.tree.map(jnp.nanmean, ms)
+    ok = ms["learned"] > 0
+    sums = {k: jnp.sum(jnp.where(ok, ms[k], 0.0)) for k in _LOGGED}
+    return runner, _masked_means(sums, jnp.sum(ms["learned"]), jnp.sum(ms["nonfinite"]))
 
 
 _LOGGED = ("loss", "td_abs_mean", "grad_norm", "train_win", "epsilon")
@@ -768,10 +781,12 @@ def train_until(
     of iterations and may overshoot by a few. Without it the batched while loop freezes
     finished seeds by selecting the whole carried state, replay buffer included, at every
     iteration (measured: 2 seeds cost more in total than 1). -> (runner, metrics: means over
-    the learning iterations of this call, NaN when none learned).
+    the learning iterations of this call, NaN when none learned; ``updates``; and
+    ``nonfinite_updates``, the updates whose loss was NaN or inf, which tell a diverged run
+    from one that has not started learning).
     """
     hp = HyperParams.from_config(trainer.cfg) if hp is None else hp
-    zeros = {k: jnp.zeros((), jnp.float32) for k in _LOGGED}
+    zeros = {k: jnp.zeros((), jnp.float32) for k in _LOGGED + ("learned", "nonfinite")}
 
     def cond(c):
         steps = c[0].env_steps
@@ -780,24 +795,30 @@ def train_until(
         return steps < target_steps
 
     def body(c):
-        r, sums, count = c
+        r, sums = c
         r, m = train_iteration(trainer, r, hp, seed_axis)
-        ok = ~jnp.isnan(m["loss"])
-        sums = {k: sums[k] + jnp.where(ok, m[k], 0.0) for k in _LOGGED}
-        return r, sums, count + ok.astype(jnp.float32)
+        ok = m["learned"] > 0
+        return r, {k: v + jnp.where(ok, m[k], 0.0) for k, v in sums.items()}
 
-    runner, sums, count = jax.lax.while_loop(cond, body, (runner, zeros, jnp.zeros(())))
-    return runner, {k: sums[k] / jnp.where(count > 0, count, jnp.nan) for k in _LOGGED}
+    runner, sums = jax.lax.while_loop(cond, body, (runner, zeros))
+    return runner, _masked_means(sums, sums["learned"], sums["nonfinite"])
 
 
 def train_and_evaluate(
-    trainer: Trainer, runner: RunnerState, target_steps, n_test: int, seed_axis: str | None = None
+    trainer: Trainer,
+    runner: RunnerState,
+    target_steps,
+    n_test: int,
+    hp: HyperParams | None = None,
+    seed_axis: str | None = None,
 ):
     """``train_until`` then a greedy test on ``n_test`` episodes, in one program.
 
+    Pass ``hp`` as an argument of the compiled program to change the learning rate, γ and
+    the other traced hyper-parameters without compiling again.
     -> (runner, {**train metrics, "test_win_rate", "test_return", "test_length"}).
     """
-    runner, m = train_until(trainer, runner, target_steps, seed_axis=seed_axis)
+    runner, m = train_until(trainer, runner, target_steps, hp, seed_axis=seed_axis)
     key, k_test = jax.random.split(runner.key)
     test = evaluate(trainer, runner.params, k_test, n_test, seed_axis)
     m.update({f"test_{k}": v for k, v in test.items()})

@@ -486,6 +486,58 @@ def test_smac_curves_quick(tmp_path):
     assert again["runs"]["3m"]["qrainbow"]["seeds"] == rec["seeds"]
 
 
+def test_smac_curves_front_door_resumes_and_stops_on_a_nonfinite_loss(tmp_path, capfd):
+    """The SMAX command end to end at a tiny budget: a run stopped at 100 env steps; a resume
+    whose loss diverges (lr=1e30) exits 3 and leaves the last good checkpoint and results as
+    they were; a plain resume then finishes the run. The learning rate is an argument of the
+    compiled program, so all three invocations share one compilation."""
+    from experiments import smac_curves
+
+    tiny = ["--maps", "3m", "--algos", "qrainbow", "--seeds", "1", "--steps", "300"]
+    tiny += ["--eval-every", "100", "--eval-episodes", "2", "--envs", "1", "--batch", "2"]
+    tiny += ["--buffer", "8", "--time-buckets", "1", "--out", str(tmp_path)]
+    first = smac_curves.main(tiny + ["--stop-at", "100"])
+    assert first["runs"]["3m"]["qrainbow"]["stopped_at"] == 100
+    ckpt = tmp_path / "checkpoints" / "3m__qrainbow.pkl"
+    good, results = ckpt.read_bytes(), (tmp_path / "smax_winrates.json").read_text()
+    assert smac_curves._load(ckpt)["points"][-1]["updates"][0] > 0  # it did learn
+
+    with pytest.raises(SystemExit) as err:
+        smac_curves.main(tiny + ["--resume", "--set", "lr=1e30"])
+    assert err.value.code == smac_curves.EXIT_NONFINITE == 3
+    msg = capfd.readouterr().err
+    assert "non-finite loss" in msg and "seed(s) [0]" in msg and str(ckpt) in msg
+    assert ckpt.read_bytes() == good
+    assert (tmp_path / "smax_winrates.json").read_text() == results
+
+    res = smac_curves.main(tiny + ["--resume"])
+    rec = res["runs"]["3m"]["qrainbow"]
+    assert rec["stopped_at"] == 300 and rec["seeds"][0]["curve"]["env_steps"][-1] >= 300
+    assert len(rec["seeds"][0]["curve"]["env_steps"]) == 3  # 100, 200, 300: one per stretch
+    assert np.isfinite(smac_curves._load(ckpt)["points"][-1]["loss"]).all()
+
+
+def test_smax_metrics_tell_divergence_from_not_learning_yet(env3m):
+    """``train_chunk`` reports NaN means only when nothing learned (updates 0, nonfinite 0),
+    and counts updates whose loss was not finite when it diverges."""
+    small = dict(replay__batch_size=2)
+    settings = sequence.LoopSettings(n_envs=1, capacity=8)
+    waiting = sequence.build_trainer(preset("qrainbow", task="smac", **small), env3m, settings)
+    _, m = jax.jit(partial(sequence.train_chunk, waiting, n_iters=1))(
+        sequence.init_runner(waiting, jax.random.key(0))
+    )
+    assert float(m["updates"]) == 0 and float(m["nonfinite_updates"]) == 0
+    assert np.isnan(float(m["loss"]))
+    wild = sequence.build_trainer(
+        preset("qrainbow", task="smac", lr=1e30, **small), env3m, settings
+    )
+    _, m = jax.jit(partial(sequence.train_chunk, wild, n_iters=4))(
+        sequence.init_runner(wild, jax.random.key(0))
+    )
+    assert float(m["updates"]) == 3  # the first iteration only fills the batch
+    assert float(m["nonfinite_updates"]) >= 1
+
+
 # ------------------------------------------------------------------------------ slow
 
 

@@ -132,13 +132,22 @@ def test_resume_from_damaged_checkpoint_still_matches(uninterrupted, tmp_path, c
 
 
 @pytest.mark.parametrize(
-    ("extra", "who"),
+    ("extra", "who", "bad_chunk", "kept"),
     [
-        (["--set", "train.nan_at_iteration=9"], "setting 0 (default) seed 0 at iteration 2"),
-        (["--sweep", "lr=0.01,1e30"], "setting 1 (lr=1e+30) seed 0"),
+        # 4 iterations per chunk: 0-based iteration 9 is the second of chunk 3; 1 and 2 were saved
+        (
+            ["--set", "train.nan_at_iteration=9"],
+            "setting 0 (default) seed 0 at iteration 2",
+            3,
+            [2, 1],
+        ),
+        # lr=1e30 diverges inside the first chunk, before anything could be saved
+        (["--sweep", "lr=0.01,1e30"], "setting 1 (lr=1e+30) seed 0", 1, []),
     ],
 )
-def test_nonfinite_loss_stops_with_last_good_checkpoint(tmp_path, capsys, extra, who):
+def test_nonfinite_loss_stops_with_last_good_checkpoint(
+    tmp_path, capsys, extra, who, bad_chunk, kept
+):
     root = tmp_path / "run"
     argv = [*BASE, "--checkpoint-every", "1", "--out", str(root), *extra]
     assert cli.main(argv, backend=fake_trainer) == cli.EXIT_NONFINITE
@@ -146,16 +155,13 @@ def test_nonfinite_loss_stops_with_last_good_checkpoint(tmp_path, capsys, extra,
     assert "non-finite loss" in err and who in err, err
     status = json.loads((root / "status.json").read_text())
     assert status["state"] == "failed" and status["reason"] == "nonfinite"
+    assert status["chunk"] == bad_chunk and f"in chunk {bad_chunk}" in err
     steps = ckpt.list_steps(root / "checkpoints")
-    bad_chunk = status["chunk"]
-    assert f"in chunk {bad_chunk}" in err
-    if steps:
-        assert steps[0][0] == bad_chunk - 1 and ckpt.verify(steps[0][1]) is None
-        assert str(steps[0][1]) in err
+    assert [s for s, _ in steps] == kept
+    if kept:
+        assert ckpt.verify(steps[0][1]) is None and f"last good checkpoint: {steps[0][1]}" in err
     else:
-        assert bad_chunk == 1 and "no checkpoint was saved yet" in err
-    if "nan_at_iteration=9" in extra[1]:
-        assert bad_chunk == 3 and [s for s, _ in steps][0] == 2
+        assert "last good checkpoint: none (no checkpoint was saved yet)" in err
 
 
 def test_save_load_roundtrip_keys_and_odd_leaves(tmp_path):

@@ -101,26 +101,99 @@ def test_snap_heading():
     assert snap_heading(-math.pi / 2) == 6
 
 
+def _centre(jitted, rc):
+    st = jitted.genv.static
+    return cell_centre(np.array(rc), st.rows, st.cols, st.cells_per_metre)
+
+
+# The grid's time model, by hand: a straight cell costs 1000/24 sim steps (1 mm per sim step),
+# a turn of D degrees max(0, D - 15)/3 + 3 (3 when already facing the target).
+STRAIGHT_CELL = 1000 / 24
+NO_TURN = 3.0
+
+
 def test_lift_carry_and_deliver_match_the_grid(lifting_small):
     _, state = _placed(lifting_small, (4, 8), 0, [(4, 14), (8, 3)])
     # lift the cube 6 cells ahead, carry it to the receptacle and drop it there
     steps = [((4, 14), 1), ((1, 22), 1)]
-    records = M.fixed_sequence(lifting_small, state, steps)
-    assert [r.grid_effect for r in records] == ["lift", "deliver"]
-    for r in records:
-        assert r.same_end and r.grid_effect == r.physics_effect
-        assert r.end_distance_m <= M.TOL.end_cells / M.CELLS_PER_METRE
-        assert r.within(), r
+    lift, deliver = M.fixed_sequence(lifting_small, state, steps)
+    assert (lift.grid_effect, lift.physics_effect) == ("lift", "lift")
+    assert (deliver.grid_effect, deliver.physics_effect) == ("deliver", "deliver")
+    # by hand: facing east, the lift stops 2 cells (the 7.35 cm stand-off) short of the cube,
+    # on cell (4, 12), 4 straight cells on; physics within one cell and 10% + 20 steps of that
+    expect_end, expect_steps = _centre(lifting_small, (4, 12)), 4 * STRAIGHT_CELL + NO_TURN
+    assert np.allclose(lift.grid_end, expect_end)
+    assert lift.grid_sim_steps == pytest.approx(expect_steps, abs=0.01)
+    assert np.hypot(*(np.array(lift.physics_end) - expect_end)) <= 1 / M.CELLS_PER_METRE
+    assert abs(lift.physics_sim_steps - expect_steps) <= 0.1 * expect_steps + 20
+    for r in (lift, deliver):
+        assert r.same_end and r.within(), r
 
 
 def test_a_straight_drive_matches_the_grid_time(lifting_small):
     _, state = _placed(lifting_small, (6, 2), 0, [(0, 0)])
-    records = M.fixed_sequence(lifting_small, state, [((6, 20), 0)])
-    r = records[0]
-    assert r.same_end and r.grid_end_kind == "done"
-    # 18 cells minus the 2-cell stand-off = 16 cells = 0.667 m: ~667 sim steps in both
-    assert abs(r.duration_ratio - 1.0) <= M.TOL.duration_rel
-    assert r.end_distance_m <= M.TOL.end_cells / M.CELLS_PER_METRE
+    # the target 12 cells ahead: the move ends 2 cells short of it, 10 straight cells = 0.417 m
+    r = M.fixed_sequence(lifting_small, state, [((6, 14), 0)])[0]
+    assert r.target_distance_m == pytest.approx(12 / 24)
+    assert r.grid_end_kind == r.physics_end_kind == "done"
+    expect_end, expect_steps = _centre(lifting_small, (6, 12)), 10 * STRAIGHT_CELL + NO_TURN
+    assert np.allclose(r.grid_end, expect_end)
+    assert r.grid_sim_steps == pytest.approx(expect_steps, abs=0.01)
+    assert np.hypot(*(np.array(r.physics_end) - expect_end)) <= 1 / M.CELLS_PER_METRE
+    assert abs(r.physics_sim_steps - expect_steps) <= 0.1 * expect_steps + 20
+
+
+def _record(**changes) -> M.MacroRecord:
+    """A lifting move that matches: both done 0.5 m on, 400 sim steps each, 1 mm apart."""
+    base = dict(
+        layout="SmallEmpty", robot_type="lifting", seed=0, step=0, channel=0,
+        grid_end=(0.0, 0.0), physics_end=(0.001, 0.0), end_distance_m=0.001,
+        grid_sim_steps=400.0, grid_clock_sim_steps=416.7, physics_sim_steps=400,
+        duration_ratio=1.0, grid_end_kind="done", physics_end_kind="done", grid_effect="none",
+        physics_effect="none", target_distance_m=0.5,
+    )  # fmt: skip
+    return M.MacroRecord(**{**base, **changes})
+
+
+@pytest.mark.parametrize(
+    ("changes", "cause"),
+    [
+        ({}, ""),
+        # 400 vs 355: 45 over, inside the 10% + 20 slack -> still a match
+        ({"physics_sim_steps": 355}, ""),
+        # the grid 78 sim steps slower, beyond the 68-step slack: its turn charges
+        ({"grid_sim_steps": 478.0}, "grid_turns"),
+        # 200 slower is more than turn charges ever measured: not explained by them
+        ({"grid_sim_steps": 600.0}, "unexplained"),
+        # physics slower: the turn charges cannot explain it
+        ({"physics_sim_steps": 520}, "unexplained"),
+        ({"end_distance_m": 1.5 / 24, "physics_end": (1.5 / 24, 0.0)}, "grid_stop"),
+        ({"target_distance_m": 0.05, "physics_sim_steps": 200}, "backup"),
+        # a target inside the stand-off does not explain ends 3 cells apart
+        ({"target_distance_m": 0.05, "end_distance_m": 3 / 24}, "grid_stop"),
+        ({"physics_end_kind": "obstacle"}, "wall_contact"),
+        ({"grid_end_kind": "obstacle"}, "grid_obstacle"),
+        ({"physics_effect": "lift"}, "grid_pickup"),
+        ({"grid_effect": "lift"}, "unexplained"),
+    ],
+)
+def test_mismatch_causes_of_hand_built_records(changes, cause):
+    assert _record(**changes).cause() == cause
+
+
+def test_the_report_records_keep_their_causes():
+    """The stored --full report's 480 macro-actions classify as they did when it was written
+    (the bucket bounds were set from them), and none is unexplained."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks/results/dynamics_match.json"
+    rows = json.loads(path.read_text())["macro_actions"]
+    names = {f.name for f in dataclasses.fields(M.MacroRecord)}
+    for row in rows:
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in row.items() if k in names}
+        assert M.MacroRecord(**fields).cause() == row["cause"] != "unexplained", row
 
 
 def test_a_target_inside_the_standoff_is_a_documented_backup(lifting_small):

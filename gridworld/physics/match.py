@@ -52,12 +52,19 @@ class Tolerances:
 
 TOL = Tolerances()
 
+# The sizes the buckets below admit, from the 480 macro-actions of the --full report: the
+# grid's turn charges make it 32-78 sim steps slower than physics where that is the only
+# difference; a target inside the stand-off leaves the two ends at most 0.86 cells apart.
+GRID_TURNS_MAX_EXCESS = 80.0  # sim steps
+BACKUP_MAX_END_CELLS = 1.0
+
 # Why a macro-action can fall outside the tolerances (MacroRecord.cause); every one but
 # "unexplained" is a documented grid-world simplification (gridworld/README.md, the report).
 CAUSES = {
     "start_overlap": "the grid's start pose puts the robot body into a wall or divider (C-space "
     "dilated by floor(RADIUS x 24) = 1 cell < RADIUS): physics registers the contact at once",
-    "backup": "target closer than the stand-off: the reference backs up, the grid only turns",
+    "backup": "target closer than the stand-off: the reference backs up, the grid only turns "
+    "(the two ends stay within one cell)",
     "wall_contact": "physics touches a wall or divider on the way or at the stand-off point "
     "(straight line to a target near a wall, 0.06 m wide body, hook box); the grid checks only "
     "the one-cell body line ahead of the origin",
@@ -80,7 +87,8 @@ CAUSES = {
     "in one simulator only: the grid pushes a cube to the cell beyond its front cell, on a "
     "diagonal 2 x 1.41 cells = 0.118 m ahead of the origin against 0.0735 m in physics, so a "
     "cube pushed towards the receptacle's edge ends up to ~2 cm further on",
-    "grid_turns": "duration outside the tolerance, grid slower: the grid charges every 45° "
+    "grid_turns": "duration outside the tolerance, grid slower by at most "
+    f"{GRID_TURNS_MAX_EXCESS:.0f} sim steps: the grid charges every 45° "
     "heading change on its path (+3 settle each) and a final face-the-target turn; the "
     "reference turns once and corrects the last 15° while driving",
     "unexplained": "none of the above",
@@ -137,7 +145,8 @@ class MacroRecord:
             return ""
         if self.start_overlap:
             return "start_overlap"
-        if self.target_distance_m < standoff(self.robot_type):
+        near = self.end_distance_m <= BACKUP_MAX_END_CELLS / CELLS_PER_METRE + 1e-9
+        if self.target_distance_m < standoff(self.robot_type) and near:
             return "backup"
         if self.grid_end_kind == "done" and self.physics_end_kind == "obstacle":
             return "wall_contact"
@@ -154,7 +163,8 @@ class MacroRecord:
             pushed = {self.grid_effect, self.physics_effect} == {"deliver", "none"}
             if self.channel == 0 and pushed:
                 return "grid_push"
-            if not self.within(tol) and self.grid_sim_steps > self.physics_sim_steps:
+            excess = self.grid_sim_steps - self.physics_sim_steps
+            if not self.within(tol) and 0 < excess <= GRID_TURNS_MAX_EXCESS:
                 return "grid_turns"
         return "unexplained"
 

@@ -6,12 +6,17 @@
 Each algorithm's seeds train in one program (``python -m experiments.train`` with
 ``--eval-every 0``) in ``RUNS/<algo>/``; a run directory that is already there is resumed from its
 last checkpoint, or read if it has finished, so an interrupted comparison continues where it
-stopped. After every algorithm the results are (re)written to ``OUT.{json,md,png}``:
+stopped. After every algorithm the results are (re)written to ``OUT.{json,md,png}``. An
+algorithm already in ``OUT.json`` but not in ``--algos`` is kept when its scenario, budget,
+evaluation episodes and resolved configuration are those the present code would run, so a
+comparison can be built one algorithm per session (``--algos qrainbow`` today, ``--algos
+iql_sim`` tomorrow, same ``--out``); a stale one is dropped with a message. The files:
 
 - JSON ``{"scenario", "decisions", "episodes", "algos": {ALGO: {"seeds", "cubes", "time_cost",
-  "collisions", "return", "summary", "config"}}, "baselines", "paper"}``: per seed the mean over
-  the final evaluation's greedy episodes; ``summary[metric]`` the mean over seeds with a 95%
-  percentile-bootstrap interval over seeds;
+  "collisions", "return", "summary", "config", "curves"}}, "baselines", "paper"}``: per seed
+  the mean over the final evaluation's greedy episodes; ``summary[metric]`` the mean over seeds
+  with a 95% percentile-bootstrap interval over seeds; ``curves`` the per-seed training curves on
+  the plot's decision grid (``{"decisions": [G], METRIC: [S][G]}``, null outside a seed's range);
 - Markdown: the table, beside the random and scripted policies and the paper's Tables III/IV;
 - PNG: training-episode cubes and collisions against decisions, mean over seeds and a 95%
   bootstrap band per algorithm.
@@ -43,6 +48,8 @@ METRICS = {
 }
 CURVE_METRICS = {"cubes": "cubes delivered", "collisions": "robot collisions"}
 BOOTSTRAP_RESAMPLES = 10_000
+# the run-directory config sections a result records, and compares before keeping a stored one
+CONFIG_KEYS = ("learner", "train", "env", "set")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,8 +189,13 @@ def summarise(values: Sequence[float]) -> dict[str, Any]:
     return {"mean": float(np.mean(values)), "ci95": [lo, hi]}
 
 
-def algo_result(root: Path) -> dict[str, Any]:
-    """Per-seed final evaluation and the summary of one finished run directory."""
+def curve_grid(steps: int) -> np.ndarray:
+    """The decision counts at which the learning curves are sampled and plotted."""
+    return np.linspace(0, steps, 81)
+
+
+def algo_result(root: Path, grid: np.ndarray) -> dict[str, Any]:
+    """Per-seed final evaluation, its summary and the training curves of a finished run."""
     rd = rdir.RunDir(root)
     final = json.loads(rd.final_json.read_text())
     members = sorted(final["members"], key=lambda r: r["seed"])
@@ -193,8 +205,22 @@ def algo_result(root: Path) -> dict[str, Any]:
     out["decisions"] = final.get("decisions", [[]])[0]
     out["summary"] = {name: summarise(out[name]) for name in METRICS}
     cfg = rd.read_config()
-    out["config"] = {k: cfg[k] for k in ("learner", "train", "env", "set")}
+    out["config"] = {k: cfg[k] for k in CONFIG_KEYS}
+    curves = learning_curves(root, grid)
+    out["curves"] = {"decisions": grid.tolist()}
+    for m, c in curves.items():
+        out["curves"][m] = [[None if np.isnan(v) else float(v) for v in row] for row in c]
     return out
+
+
+def stored_curves(record: dict[str, Any]) -> dict[str, np.ndarray] | None:
+    """``{metric: f32[S, G]}`` from a JSON record's ``curves`` (None when it has none)."""
+    if "curves" not in record:
+        return None
+    return {
+        m: np.asarray([[np.nan if v is None else v for v in row] for row in record["curves"][m]])
+        for m in CURVE_METRICS
+    }
 
 
 def baselines_of(root: Path) -> dict[str, Any]:
@@ -276,7 +302,9 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(result: dict[str, Any], curves: dict[str, dict[str, np.ndarray]], grid, path: Path):
+def plot(
+    result: dict[str, Any], curves: dict[str, dict[str, np.ndarray] | None], grid, path: Path
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -285,6 +313,8 @@ def plot(result: dict[str, Any], curves: dict[str, dict[str, np.ndarray]], grid,
     fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(5 * len(CURVE_METRICS), 3.6))
     for ax, (m, label) in zip(axes, CURVE_METRICS.items(), strict=True):
         for algo, c in curves.items():
+            if c is None:  # a result kept from before curves were recorded
+                continue
             mean, lo, hi = curve_band(c[m])
             n = len(result["algos"][algo]["seeds"])
             (line,) = ax.plot(grid, mean, label=f"{algo} ({n} seeds)")
@@ -299,13 +329,86 @@ def plot(result: dict[str, Any], curves: dict[str, dict[str, np.ndarray]], grid,
     plt.close(fig)
 
 
+def expected_config(args: argparse.Namespace, algo: str, sets: Sequence[str]) -> dict[str, Any]:
+    """The ``CONFIG_KEYS`` sections a new run of ``algo`` with ``sets`` would record today."""
+    from experiments import settings as st
+    from experiments import train
+
+    ns = train.build_parser().parse_args(train_argv(args, algo, sets, Path("unused")))
+    cli = {name: getattr(ns, name) for name in st.OPTIONS}
+    cli["set"] = st.parse_assignments(ns.set, "--set")
+    cli["sweep"] = {}
+    resolved = st.resolve(cli, None, train._load_backend())  # noqa: SLF001
+    return json.loads(json.dumps({k: resolved[k] for k in CONFIG_KEYS}, default=rdir._json_default))  # noqa: SLF001
+
+
+def config_differences(stored: Any, want: Any, prefix: str = "") -> tuple[list[str], list[str]]:
+    """(dotted keys whose values differ, dotted keys ``want`` has and ``stored`` lacks)."""
+    if not (isinstance(stored, dict) and isinstance(want, dict)):
+        return ([prefix.rstrip(".")] if stored != want else []), []
+    changed, added = [], []
+    for key in sorted(set(stored) | set(want)):
+        name = f"{prefix}{key}"
+        if key not in want:
+            changed.append(name)
+        elif key not in stored:
+            added.append(name)
+        else:
+            c, a = config_differences(stored[key], want[key], f"{name}.")
+            changed += c
+            added += a
+    return changed, added
+
+
+def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """The algorithms of an earlier ``OUT.json`` (not in ``skip``) that match this comparison.
+
+    Returns ``{ALGO: record}``. A record whose scenario, budget, episodes or resolved
+    configuration differ is dropped, and the message says which; a configuration field the
+    stored record lacks was added to the code after it ran (new switches default to the old
+    behaviour), so it is listed, not counted as a difference.
+    """
+    path = args.out.with_suffix(".json")
+    if not path.is_file():
+        return {}
+    old = json.loads(path.read_text())
+    same = {"scenario": args.scenario, "decisions": args.steps, "episodes": args.eval_episodes}
+    diff = [f"{k} {old.get(k)!r} (asked {v!r})" for k, v in same.items() if old.get(k) != v]
+    kept: dict[str, Any] = {}
+    for algo, record in old.get("algos", {}).items():
+        if algo in skip:
+            continue
+        if diff:
+            print(f"{algo}: dropped from {path}: {', '.join(diff)}", file=sys.stderr)
+            continue
+        stored = record.get("config", {})
+        sets = [f"{k}={v}" for k, v in stored.get("set", {}).items()]
+        want = expected_config(args, algo, sets)
+        changed, added = config_differences(stored, want)
+        if changed:
+            print(
+                f"{algo}: dropped from {path}: {', '.join(changed)} differ from what the present "
+                "code runs; rerun it with --algos",
+                file=sys.stderr,
+            )
+            continue
+        note = f"; fields added since: {', '.join(added)}" if added else ""
+        print(f"{algo}: kept from {path} (same budget and configuration{note})", file=sys.stderr)
+        kept[algo] = record
+    return kept
+
+
 def write_results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str, Any]:
-    """(Re)write OUT.{json,md,png} from the finished run directories in ``roots``."""
+    """(Re)write OUT.{json,md,png} from the finished run directories in ``roots`` and the
+    matching algorithms of an earlier OUT.json (:func:`kept_results`)."""
+    grid = curve_grid(args.steps)
+    kept = kept_results(args, list(roots))
+    fresh = {a: algo_result(r, grid) for a, r in roots.items()}
     result: dict[str, Any] = {
         "scenario": args.scenario,
         "decisions": args.steps,
         "episodes": args.eval_episodes,
-        "algos": {a: algo_result(r) for a, r in roots.items()},
+        "algos": {**kept, **fresh},
         "baselines": baselines_of(next(iter(roots.values()))),
         "paper": {
             method: {
@@ -319,8 +422,7 @@ def write_results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str,
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rdir.write_json(args.out.with_suffix(".json"), result)
     args.out.with_suffix(".md").write_text(markdown(result))
-    grid = np.linspace(0, args.steps, 81)
-    curves = {a: learning_curves(r, grid) for a, r in roots.items()}
+    curves = {a: stored_curves(r) for a, r in result["algos"].items()}
     plot(result, curves, grid, args.out.with_suffix(".png"))
     return result
 

@@ -67,13 +67,20 @@ def test_bad_options_exit_2_and_write_nothing(tmp_path: Path, capsys, args, name
 
 
 def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_path: Path, capsys):
-    """Two presets × two seeds for 60 decisions, then the same command again: it reads the
-    finished run directories instead of training them anew."""
+    """Two presets × two seeds for 60 decisions, built one algorithm per command (as across
+    sessions), then both at once: the second reads the finished run directories instead of
+    training them anew and gives the same file."""
     runs, out = tmp_path / "runs", tmp_path / "res" / "ref"
     argv = ["--algos", "qrainbow,iql_sim", "--seeds", "2", "--steps", "60", "--chunk", "4"]
     argv += ["--eval-episodes", "2", "--runs", str(runs), "--out", str(out)]
-    assert compare.main(argv) == 0
+    assert compare.main(["--algos", "qrainbow", *argv[2:]]) == 0
+    alone = json.loads(out.with_suffix(".json").read_text())
+    assert list(alone["algos"]) == ["qrainbow"]
+    capsys.readouterr()
+    assert compare.main(["--algos", "iql_sim", *argv[2:]]) == 0
+    assert "qrainbow: kept from" in capsys.readouterr().err
     result = json.loads(out.with_suffix(".json").read_text())
+    assert result["algos"]["qrainbow"] == alone["algos"]["qrainbow"]
     assert (result["scenario"], result["decisions"]) == ("4L-SmallEmpty", 60)
     assert set(result["algos"]) == {"qrainbow", "iql_sim"}
     for r in result["algos"].values():
@@ -96,6 +103,16 @@ def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_p
     assert "has finished; reading it" in capsys.readouterr().err
     assert {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()} == mtimes
     assert json.loads(out.with_suffix(".json").read_text()) == result
+    curves = result["algos"]["iql_sim"]["curves"]
+    assert len(curves["decisions"]) == len(curves["cubes"][0]) and len(curves["cubes"]) == 2
+    # a stored result whose configuration the present code would not run is dropped, not kept
+    stale = json.loads(out.with_suffix(".json").read_text())
+    stale["algos"]["qrainbow"]["config"]["learner"]["gamma"] = 0.5
+    out.with_suffix(".json").write_text(json.dumps(stale))
+    capsys.readouterr()
+    assert compare.main(["--algos", "iql_sim", *argv[2:]]) == 0
+    assert "qrainbow: dropped" in (err := capsys.readouterr().err) and "learner.gamma" in err
+    assert list(json.loads(out.with_suffix(".json").read_text())["algos"]) == ["iql_sim"]
     # another budget in the same run directories is refused, not mixed in
     assert compare.main([*argv[:5], "61", *argv[6:]]) == compare.EXIT_BAD_OPTIONS
 

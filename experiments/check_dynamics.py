@@ -42,7 +42,8 @@ DEFAULT_ACTIONS, FULL_ACTIONS = 8, 20
 DEFAULT_EPISODES = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}
 CLOSED_LOOP = {("SmallEmpty", "4L"), ("SmallEmpty", "4R")}  # --full: every episode pair
 # The reference has no episode cap: an episode ends when every cube is delivered or after 100
-# decisions per robot without a delivery (sim-spec §5). This cap only bounds a runaway run.
+# decisions per robot without a delivery (docs/simulation.md §9). This cap only bounds a runaway
+# run.
 EPISODE_DECISION_CAP = 3000
 
 
@@ -51,8 +52,9 @@ KNOWN_MISMATCHES = [
     "",
     "Every macro-action outside the tolerances is given the first cause that applies "
     "(`gridworld.physics.match.MacroRecord.cause`; table above). The pymunk side follows the "
-    "reference controller (sim-spec §2.3): straight drives of 0.0237/0.128/0.222/0.326 m take "
-    "24/129/223/327 sim steps (reference 26/130/224/328), turns add 10/25/40/55 steps for "
+    "reference controller (docs/simulation.md §4): straight drives of "
+    "0.0237/0.128/0.222/0.326 m take 24/129/223/327 sim steps (reference 26/130/224/328), "
+    "turns add 10/25/40/55 steps for "
     "45/90/135/180° (reference ~10/25/36/54), robot and obstacle collisions are body contacts "
     "(including hook boxes and carried cubes) checked after 5 mm of travel or when stopped. "
     "Every cause except 'unexplained' is a grid-world rule:",

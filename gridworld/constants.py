@@ -11,7 +11,7 @@ import numpy as np
 ROBOT_TYPES = ("lifting", "pushing", "throwing", "rescue")
 LIFTING, PUSHING, THROWING, RESCUE = range(4)
 
-# Spec §2.1: RADIUS (C-space dilation), EE (front of the robot ahead of its origin).
+# docs/simulation.md §3.1: RADIUS (C-space dilation), EE (front of the robot ahead of its origin).
 RADIUS = {"lifting": 0.0596, "pushing": 0.0640, "throwing": 0.0649, "rescue": 0.0596}
 END_EFFECTOR = {"lifting": 0.0515, "pushing": 0.0565, "throwing": 0.0575, "rescue": 0.0515}
 N_ACTION_CHANNELS = {"lifting": 2, "pushing": 1, "throwing": 2, "rescue": 2}
@@ -28,7 +28,8 @@ CAMERA_AHEAD = 0.0455  # forward camera, ahead of the origin
 VIEW_NEAR, VIEW_FAR = 0.04, 1.11  # floor trapezoid seen by the camera, ahead of the camera
 VIEW_HALF_WIDTH0, VIEW_HALF_WIDTH_SLOPE = 0.036, 0.889
 
-# Timing (spec §2.3, §8.3): 1 mm per sim step, 3 degrees per sim step beyond 15 degrees, settle.
+# Timing (docs/simulation.md §4.2, §4.5): 1 mm per sim step, 3 degrees per sim step beyond 15
+# degrees, settle.
 SIM_STEPS_PER_METRE = 1000.0
 SIM_STEPS_PER_SECOND = 240.0
 TURN_FREE_DEGREES = 15.0
@@ -38,7 +39,7 @@ DROP_STEPS = 30.0
 THROW_STEPS = 100.0
 MACRO_STEP_CAP = 3200.0
 
-# Rewards (spec §4).
+# Rewards (docs/simulation.md §8).
 SUCCESS_REWARD = 1.0
 PARTIAL_SCALE = 2.0
 OBSTACLE_PENALTY = 0.25

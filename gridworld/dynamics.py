@@ -158,7 +158,9 @@ def _stop_offsets(st: EnvStatic) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _stop_goal(st: EnvStatic, params: EnvParams, state: State, target: jax.Array, goal):
-    """(i32[N] flat stop cell, bool[N] found): where the macro-action ends (sim-spec §2.3.3).
+    """(i32[N] flat stop cell, bool[N] found): where the macro-action ends.
+
+    docs/simulation.md §4.1.
 
     The reference stops on the straight line from the robot to the target T at the metric
     stand-off s = EE + half a cube: P = T - s (T - start) / |T - start|. The grid stops on the

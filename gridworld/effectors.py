@@ -1,8 +1,8 @@
 """End of a macro-action (final turn, end effectors), deliveries, shaped rewards, and the
 primitive step that composes them with the motion of ``dynamics``.
 
-Rewards follow spec §4; every reward event is added to ``State.reward_acc`` of the robot that
-earns it and to the primitive step's team reward. Shapes: N robots, M cubes.
+Rewards follow docs/simulation.md §8; every reward event is added to ``State.reward_acc`` of the
+robot that earns it and to the primitive step's team reward. Shapes: N robots, M cubes.
 """
 
 from __future__ import annotations

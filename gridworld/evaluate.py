@@ -5,7 +5,7 @@ A *policy* is a pure function ``policy(key, obs, state, env) -> actions`` (i32[N
 ``terminated | truncated`` is set (the env auto-resets after it, so the counters are read from
 that step's ``info``, which still belongs to the finished episode).
 
-Metrics per episode (the paper's Table III/IV and sim-spec §5):
+Metrics per episode (the paper's Table III/IV and docs/simulation.md §9):
 
 * ``time_cost_s``: simulated seconds until the episode ended (reference sim steps / 240),
 * ``robot_collisions``: the reference's team count (sum of per-macro-action robot-hit flags),

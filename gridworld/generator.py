@@ -1,4 +1,4 @@
-"""Initial states: key -> State (random spawn as in spec §1.3), or hand-placed for tests."""
+"""Initial states: key -> State (random spawn, docs/simulation.md §2.3), or hand-placed (tests)."""
 
 from __future__ import annotations
 

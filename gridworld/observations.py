@@ -13,7 +13,7 @@ from gridworld import constants as C
 from gridworld import dynamics as D
 from gridworld.types import EnvParams, EnvStatic, Observation, State
 
-DIST_SCALE = 0.25  # distance channels hold 0.25 * metres (spec §3.3)
+DIST_SCALE = 0.25  # distance channels hold 0.25 * metres (docs/simulation.md §7)
 
 
 def true_codes(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:

@@ -1,4 +1,4 @@
-"""Baseline policies: uniform random and a scripted heuristic (sim-spec §9.1 "oracle").
+"""Baseline policies: uniform random and a scripted heuristic (docs/simulation.md §11 "oracle").
 
 Both are pure JAX functions ``policy(key, obs, state, env) -> actions`` (i32[N]) usable under
 ``jit`` and ``vmap`` (``env`` is static: only its small tables, ``env.default_params.obstacle``,
@@ -41,12 +41,12 @@ from flax import struct
 
 from gridworld import constants as C
 
-PUSH_BEYOND = 0.10  # metres beyond the cube, towards the receptacle (spec §9.1)
+PUSH_BEYOND = 0.10  # metres beyond the cube, towards the receptacle (docs/simulation.md §11)
 PUSH_BEHIND = 0.09  # metres behind the cube where a pusher lines up
 PUSH_SIDE = 0.12  # metres to the side when going round a cube
 THROW_STAGE = 0.12  # metres on the receptacle side of the cube where a thrower lines up
 CLAIM_RADIUS = 0.10  # a cube this close to a busy robot's target is taken
-BACKOFF_MIN, BACKOFF_MAX = 0.10, 0.20  # metres (spec §9.1)
+BACKOFF_MIN, BACKOFF_MAX = 0.10, 0.20  # metres (docs/simulation.md §11)
 HOME_LOOKAHEAD = 0.09  # metres: a cube's way home is read this far ahead on the field
 ESCAPE_CELLS = 5  # an escaping robot drives to a random cell at most this far away
 

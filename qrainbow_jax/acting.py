@@ -1,4 +1,4 @@
-"""Decentralised acting (algo-spec §4.3 behaviour policy, §5 noisy, test 24).
+"""Decentralised acting (docs/algorithm.md §7.5; noisy nets §8.3; test 24 of §10).
 
 Each agent acts from its own local observation only: the global state never enters. Only agents
 with ``decide`` draw a new macro-action; the others keep ``current_actions``. Exploration is

@@ -1,8 +1,9 @@
 """Learner configuration: frozen dataclasses validated once, presets, and ``key=value`` overrides.
 
-Defaults follow algo-spec §8 for the asynchronous multi-robot task; ``task="smac"`` in
+Defaults (docs/algorithm.md §9) are those of the asynchronous multi-robot task; ``task="smac"`` in
 :func:`preset` gives the synchronous SMAC-like variant (GRU agents, Adam 1e-3, γ 0.99, clip 10,
-hard target every 200 updates). Every switch of algo-spec §5 is a field of :class:`LearnerConfig`.
+hard target every 200 updates). Every switch of docs/algorithm.md §8 is a field of
+:class:`LearnerConfig`.
 
 A bad value raises ``ValueError`` naming the field, the value and the allowed range or choices.
 """
@@ -72,7 +73,7 @@ def _bool(cls: str, field: str, value: Any) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
-    """Agent network sizes (algo-spec §2.1). Consumed by the trainer when it builds the networks.
+    """Agent network sizes (docs/algorithm.md §2). Consumed by the trainer when it builds them.
 
     ``agent="qmap"`` is the per-robot-type fully convolutional Q-map net of the robot task,
     ``"mlp"``/``"gru"`` the vector-observation agents of the SMAC-like task.
@@ -109,7 +110,7 @@ class NetworkConfig:
 
 @dataclasses.dataclass(frozen=True)
 class MixerConfig:
-    """Mixer choice and Qatten/QMIX dimensions (algo-spec §2.2, §2.3 defaults)."""
+    """Mixer choice and Qatten/QMIX dimensions (docs/algorithm.md §3; defaults §9.1)."""
 
     kind: str = "qatten"
     n_heads: int = 4
@@ -141,7 +142,7 @@ class MixerConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ReplayConfig:
-    """Replay buffer settings (algo-spec §3.2, §3.4, §8): ``per`` switches prioritised replay."""
+    """Replay settings (docs/algorithm.md §4.5, §9.1): ``per`` switches prioritised replay."""
 
     per: bool = True
     capacity: int = 10_000
@@ -170,7 +171,7 @@ class ReplayConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """Everything the learner's loss and update need (algo-spec §3–§5, §8).
+    """Everything the learner's loss and update need (docs/algorithm.md §4–§9).
 
     Defaults: the robot task with Qrainbow proper (Qatten + double + dueling + PER, async).
     ``lr``, ``gamma``, ``mixer.attend_reg_coef``, ``target_period``, ``tau`` and ``grad_clip``
@@ -181,7 +182,7 @@ class LearnerConfig:
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     mixer: MixerConfig = dataclasses.field(default_factory=MixerConfig)
     replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
-    # Rainbow switches (algo-spec §5)
+    # Rainbow switches (docs/algorithm.md §8)
     double_q: bool = True
     dueling: bool = True
     # "nstep": n-step windows of replayed records (robot task); "macro": windows that end once

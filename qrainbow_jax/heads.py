@@ -9,14 +9,14 @@ Public API
     ``__call__(x: f32[..., p], deterministic=True) -> f32[..., features]``: nn.Dense or NoisyDense.
 ``VectorQHead(n_actions, dueling=True, noisy=False, sigma0=0.5, n_quantiles=None)``
     ``__call__(h: f32[..., F], deterministic=True) -> q``, q f32[..., A] (n_quantiles None) or
-    f32[..., A, K]. V = Dense(h) and A = Dense(h) (linear layers, algo-spec §2.1).
+    f32[..., A, K]. V = Dense(h) and A = Dense(h) (linear layers, docs/algorithm.md §2.3).
 ``MapQHead(n_action_channels, dueling=True, noisy=False, sigma0=0.5, n_quantiles=None, block=1)``
     ``__call__(pix: f32[..., s, s, Cf], pooled: f32[..., F], deterministic=True, fine=None) -> q``,
     S = block·s; q f32[..., C·S·S] or f32[..., C·S·S, K], row-major: a = c·S·S + i·S + j.
     A = (noisy) 1×1 conv on ``pix`` with block²·C·K outputs, rearranged depth-to-space (pixel
     shuffle: output pixel (i, j) reads sub-position (i mod block, j mod block) of coarse cell
-    (i // block, j // block)); V = MLP F → F → K on ``pooled`` (spec §2.1: V from pooled trunk
-    features, the per-pixel map as A). ``fine`` (f32[..., C·S·S, K], optional) is a
+    (i // block, j // block)); V = MLP F → F → K on ``pooled`` (docs/algorithm.md §2.3: V from
+    pooled trunk features, the per-pixel map as A). ``fine`` (f32[..., C·S·S, K], optional) is a
     full-resolution term added to A before the dueling combination (``QMapNet.pixel_hidden``).
 
 Both heads ``sow`` V (f32[..., K]) and A (f32[..., A, K]) into the 'intermediates' collection as

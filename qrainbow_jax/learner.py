@@ -1,4 +1,4 @@
-"""The Qrainbow learner: one update step for every mixer and Rainbow switch (algo-spec §3–§5).
+"""The Qrainbow learner: one update step for every mixer and switch (docs/algorithm.md §4–§8).
 
 Public API
 ----------

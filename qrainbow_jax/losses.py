@@ -1,4 +1,4 @@
-"""Per-example TD losses (algo-spec §3.2, §5 "qr"): squared error, Huber, quantile Huber.
+"""Per-example TD losses (docs/algorithm.md §4.3, §8.2 "qr"): squared error, Huber, quantile Huber.
 
 rlax style: each function takes one example, asserts ranks at entry, and the caller vmaps over
 the batch and applies importance weights and padding masks (:func:`weighted_mean`).
@@ -33,7 +33,7 @@ def quantile_fractions(n: int) -> jax.Array:
 
 
 def quantile_huber_loss(pred: jax.Array, target: jax.Array, kappa: float = 1.0) -> jax.Array:
-    """QR-DQN quantile Huber loss of one example, averaged over the N×N pairs (algo-spec §5).
+    """QR-DQN quantile Huber loss of one example, mean over the N×N pairs (docs/algorithm.md §8.2).
 
     ρ_κ(u) = |τ̂_i − 1{u < 0}| · H_κ(u) / κ with u_ij = target_j − pred_i and H_κ the Huber
     function; returns mean_{i,j} ρ_κ(u_ij). pred: f32[N] quantiles at τ̂, target: f32[N'] samples.

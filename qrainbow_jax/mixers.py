@@ -1,4 +1,4 @@
-"""Value-decomposition mixers behind one interface (algo-spec §2.2, §2.3, §5 "qr").
+"""Value-decomposition mixers behind one interface (docs/algorithm.md §3, §8.2 "qr").
 
 Public API
 ----------
@@ -15,7 +15,7 @@ Public API
     * state: raw global state f32[B, ...] (map [B, H, W, C] or vector [B, D]); the mixer embeds
       it with its own ``state_encoder`` (None = identity, for vector states).
     * agent_features: f32[B, N, U], Qatten keys u_i (required for "qatten"; ignored otherwise);
-      ``stop_gradient`` is applied when ``stop_gradient_features`` (spec §2.1 assumption).
+      ``stop_gradient`` is applied when ``stop_gradient_features`` (docs/algorithm.md §2.5).
     * alive: bool[B, N] | None, Qatten ``mask_dead`` (dead agents' logits → −1e9). Off by default.
     * q_tot: "none" → qs unchanged (f32[B, N] or f32[B, N, K]: independent learners);
       "vdn"/"qmix"/"qatten" → f32[B] or f32[B, K].
@@ -27,7 +27,7 @@ Public API
       and "entropy" f32[B, H] (per-head entropy of λ, ≤ log N).
 ``mix_linear(weights f32[B, N], bias f32[B], qs f32[B, N] | f32[B, N, K]) -> f32[B] | f32[B, K]``
 
-Qatten (exact math, spec §2.2; ``nonlinear=False`` is the only mode, as IGM requires):
+Qatten (exact math, docs/algorithm.md §3.2; ``nonlinear=False`` is the only mode, as IGM requires):
     e = e_s(s); query_h = W2_h ReLU(W1 e + b) (no bias on W2); key_{h,i} = W_k,h u_i (no bias);
     logit_{h,i} = <query_h, key_{h,i}>; λ_{h,i} = softmax_i(logit_{h,i}/√d);
     w_h = |MLP_{64}(e)| (or 1); c(s) = MLP_{32}(e) (or 0); Q_tot = c + Σ_h w_h Σ_i λ_{h,i} q_i.
@@ -126,7 +126,7 @@ class Mixer(nn.Module):
         return jnp.sum(hidden * w2, axis=-1) + b2
 
     def _qatten_weights(self, e, feats, alive):
-        """Qatten's k_i(s), c(s) and attention diagnostics (spec §2.2)."""
+        """Qatten's k_i(s), c(s) and attention diagnostics (docs/algorithm.md §3.2)."""
         h, d = self.n_heads, self.embed_dim
         if self.stop_gradient_features:
             feats = jax.lax.stop_gradient(feats)

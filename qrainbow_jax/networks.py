@@ -1,4 +1,4 @@
-"""Agent networks (algo-spec §2.1) and the mixer's state encoder. Task-agnostic (no grid world).
+"""Agent networks (docs/algorithm.md §2) and the mixer's state encoder. Task-agnostic (no grid).
 
 Public API (shapes: ``...`` = any leading batch axes; K = n_quantiles when set)
 -----------------------------------------------------------------------------
@@ -47,10 +47,10 @@ Every convolution is a ``MatmulConv`` (patches + one matrix product; the same pa
 15x slower than alone (``python -m benchmarks.conv_in_loop``: 252 vs 12 ms for 128 maps), the
 matrix product's at the same speed in and out of loops (16.5 ms).
 26 881 parameters (C = 5 input channels, C_a = 2), ~0.9 M multiply-adds per 24×24 map (the
-spec's reference ResNet-18 FCN on 96×96 maps: ~300× more). Timing: ``pytest -m slow -s
-tests/test_networks.py -k timing`` (batch 32 × 4 agents × 24×24×5, jit, 2 shared CPU cores):
-best of 5 × 20 calls: forward 4.3 ms, forward+backward 14.6 ms at load ≈ 3 (other jobs running);
-8.9 ms / 29.6 ms at load ≈ 14.
+reference's ResNet-18 FCN on 96×96 maps, docs/simulation.md §10: ~300× more). Timing:
+``pytest -m slow -s tests/test_networks.py -k timing`` (batch 32 × 4 agents × 24×24×5, jit,
+2 shared CPU cores): best of 5 × 20 calls: forward 4.3 ms, forward+backward 14.6 ms at load ≈ 3
+(other jobs running); 8.9 ms / 29.6 ms at load ≈ 14.
 """
 
 import functools

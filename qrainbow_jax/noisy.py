@@ -1,4 +1,4 @@
-"""Factorised-Gaussian noisy linear layer (Fortunato et al. 2018; algo-spec §5 `noisy`).
+"""Factorised-Gaussian noisy linear layer (Fortunato et al. 2018; docs/algorithm.md §8.3).
 
 Public API
 ----------

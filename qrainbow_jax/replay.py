@@ -16,14 +16,14 @@ stored in the dtype of the example item (keep maps ``uint8``/``bfloat16`` to sav
 Everything works under ``jit`` (donate the state), ``lax.scan`` and ``vmap`` over a leading seed
 axis of the whole state. There is no Python control flow on traced values.
 
-Priorities (algo-spec §3.2, §3.4, §7):
+Priorities (docs/algorithm.md §4.5):
 
 * ``set_priorities`` takes raw priorities ``|δ|`` and stores the leaf ``(|δ| + eps)**alpha``:
   alpha is applied once, here, and nowhere else. A leaf whose ``|δ| + eps`` is 0 stays 0, so with
   ``eps=0`` an item can be made unsampleable (also when ``alpha == 0``).
 * New items get exactly ``max_priority``, the running maximum of every leaf ever stored
-  (initially 1.0, as in the PER paper, PyMARL2 and flashbax), in float32, never truncated (the
-  flashbax 0.1.3 bug of spec §7.3 gave ``floor(max)``).
+  (initially 1.0, as in the PER paper, PyMARL2 and flashbax), in float32, never truncated
+  (flashbax 0.1.3 gives ``floor(max)``).
 * Duplicate indices in one ``set_priorities`` call give the result of applying the writes one by
   one in order: the last value wins, and every value counts towards ``max_priority``.
   Indices outside the filled slots are ignored.
@@ -45,7 +45,7 @@ cumulative sum over the leaf array + ``jnp.searchsorted``. The tree is the one u
   item boundaries with an absolute error ~``1e-7 * total``, i.e. up to ~``N * 1e-7`` relative
   per item (1 % at 10^5);
 * **no drift**: internal nodes are recomputed as ``left + right`` (never updated by deltas), so
-  the tree always equals a from-scratch rebuild bit for bit (spec test 23).
+  the tree always equals a from-scratch rebuild bit for bit (docs/algorithm.md §10, test 23).
 
 Draws are i.i.d. with replacement (duplicates in a batch are possible, as in PER).
 """
@@ -293,7 +293,7 @@ def make_prioritised_buffer(
         capacity: number of slots, in [1, 2**30].
         sample_batch_size: items per ``sample``, >= 1.
         alpha: priority exponent in [0, 1]; leaves are ``(|δ| + eps)**alpha``.
-        eps: added to raw priorities, >= 0 (algo-spec §3.4: 1e-6).
+        eps: added to raw priorities, >= 0 (docs/algorithm.md §4.5: 1e-6).
         is_norm: importance-weight normalisation, ``"batch"`` (max over the batch, default) or
             ``"buffer"`` (max over all filled, sampleable items).
 

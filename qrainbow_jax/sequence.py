@@ -1,4 +1,4 @@
-"""Episode items, the sequence (RNN) loss and the episode training loop (algo-spec §3.3, §6).
+"""Episode items, the sequence (RNN) loss and the episode training loop (docs/algorithm.md §6).
 
 The SMAC-like task (SMAX, ``qrainbow_jax.smax``) trains recurrent agents on whole sampled
 episodes, PyMARL2-style. Everything here is a pure function of explicit arguments; the static
@@ -16,7 +16,7 @@ Done alignment (guards JaxMARL issue #119): ``reset`` and ``terminated`` are two
 unroll resets on ``reset[t]``; the target of transition t bootstraps from step t+1 unless
 ``terminated[t]``. A time-limit end is not terminal (SMAX truncation bootstraps).
 
-Loss (spec §3.3), with mask_t = filled_t · Π_{t'<t} (1 − terminated_t'):
+Loss (docs/algorithm.md §6), with mask_t = filled_t · Π_{t'<t} (1 − terminated_t'):
     δ_{b,t} = Q_tot(τ_t, a_t, s_t) − [r_t + γ (1 − term_t) Q⁻_tot(τ_{t+1}, a*_{t+1}, s_{t+1})]
     or, with ``multistep="td_lambda"``, Q_tot − G^λ_t (``targets.lambda_returns``: the
     λ-return over the episode, Q⁻_tot as above at every step)
@@ -73,7 +73,7 @@ class Episode:
 
 @dataclasses.dataclass(frozen=True)
 class LoopSettings:
-    """Episode-loop settings (algo-spec §8, SMAC-like column; CPU-sized defaults).
+    """Episode-loop settings (docs/algorithm.md §9.4; CPU-sized defaults).
 
     n_envs: episodes collected per iteration (PyMARL2: 8 parallel envs, 1 update each).
     capacity: buffer size in episodes (PyMARL2: 5000). epsilon_*: linear ε schedule over

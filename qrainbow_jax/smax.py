@@ -13,7 +13,7 @@ Public API (N allies, A = n_enemies + 5 actions, O obs size, S world-state size,
 -> (env_state, SmaxObs, SmaxStepOut)``: no auto-reset (the episode loop of ``sequence.py``
 starts every episode from ``reset`` and masks the steps after the end).
 ``SmaxObs``: obs f32[N, O], state f32[S], avail bool[N, A], alive bool[N], features f32[N, U]
-(each ally's own rows of the world state: Qatten's keys u_i, algo-spec §2.2).
+(each ally's own rows of the world state: Qatten's keys u_i, docs/algorithm.md §2.5).
 
 Bounded inputs. The agents' observations are SMAX's (relative positions / sight range and
 movement in [-1, 1]; health, last attack and cooldown fractions, type bits in [0, 1]). The world

@@ -1,4 +1,4 @@
-"""Bootstrap actions, discounts and returns for Mac-JERT targets (algo-spec §3.1, §3.5, §4.3).
+"""Bootstrap actions, discounts and returns for Mac-JERT targets (docs/algorithm.md §4.1, §5, §7.3).
 
 Pure per-example functions on plain arrays (rlax style): each asserts its ranks at entry and the
 caller vmaps over the batch. Nothing here knows about networks or mixers.
@@ -10,7 +10,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-NEG_INF = -1e10  # value given to unavailable actions before every argmax (algo-spec §3.1)
+NEG_INF = -1e10  # value given to unavailable actions before every argmax (docs/algorithm.md §4.1)
 
 
 def masked_argmax(q: jax.Array, avail: jax.Array) -> jax.Array:
@@ -34,7 +34,7 @@ def bootstrap_actions(
     act: jax.Array,
     double_q: bool,
 ) -> jax.Array:
-    """Joint action m'* at t_{j+1} for the target (algo-spec §4.3).
+    """Joint action m'* at t_{j+1} for the target (docs/algorithm.md §7.3).
 
     Agents with ``done_next`` re-plan: masked argmax of the online Q (``double_q``) or of the
     target Q. Undone agents keep executing ``act`` — no availability mask is applied to them.
@@ -62,7 +62,7 @@ def no_bootstrap(
     """The record's ``terminal`` flag: termination always; a time-limit end iff not bootstrapping.
 
     Every episode end is a joint boundary (``done_next`` all True); only this flag decides
-    whether the target bootstraps from the stored final state (algo-spec §4.2).
+    whether the target bootstraps from the stored final state (docs/algorithm.md §4.4).
     """
     truncated_stop = jnp.logical_and(truncated, not bootstrap_on_truncation)
     return jnp.logical_or(terminated, truncated_stop)
@@ -115,7 +115,7 @@ def nstep_return(
     gamma: jax.Array | float,
     discount_mode: str,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """n-step return over a window of n consecutive joint macro-transitions (algo-spec §3.5).
+    """n-step return over n consecutive joint macro-transitions (docs/algorithm.md §5.1).
 
     G = Σ_{k<n'} Γ_k rc_k with Γ_0 = 1, Γ_{k+1} = Γ_k · γ^{dur_k}; n' = min(n, records up to and
     including the first terminal, leading valid records). ``valid[k]`` must be 0 for padding and

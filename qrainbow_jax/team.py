@@ -1,4 +1,4 @@
-"""Heterogeneous teams: one agent network (and one parameter set) per robot TYPE (algo-spec §2.1).
+"""Heterogeneous teams: one network and parameter set per robot TYPE (docs/algorithm.md §2.4).
 
 Public API
 ----------

@@ -262,7 +262,7 @@ def robot_gamma(discount_mode: str) -> float:
 def default_learner_overrides(algo: str = "qrainbow") -> dict[str, Any]:
     """Learner overrides of the ``make train`` configuration (on top of ``preset(algo)``).
 
-    Adam (the spec's alternative optimiser, algo-spec §8) instead of the reference SGD, global-norm
+    Adam (docs/algorithm.md §9.2) instead of the reference SGD, global-norm
     clip 10, and the hard target update every 250 updates = 1000 robot decisions at
     ``train_freq=4`` (the reference period, which the learner counts in updates). γ is
     :func:`robot_gamma` of the preset's discount mode: 0.85 per robot macro-action either way.

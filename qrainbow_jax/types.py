@@ -1,4 +1,4 @@
-"""The Mac-JERT record (docs/architecture.md §2, algo-spec §4.2): one per joint decision point.
+"""The Mac-JERT record (docs/architecture.md §2, docs/algorithm.md §7.1): one per decision point.
 
 Shapes are per record; replay adds a leading batch axis ``B`` and, for n-step targets, a window
 axis ``[B, n, ...]`` (record j and the n−1 records after it, in time order).

@@ -1,4 +1,4 @@
-"""Rasterised layouts against the spec (§1): room size, openings, receptacle, at 24 and 48
+"""Rasterised layouts against docs/simulation.md §2: room size, openings, receptacle, at 24 and 48
 cells per metre, within a cell."""
 
 import numpy as np

@@ -1,4 +1,5 @@
-"""Learner update, Mac-JERT targets and decentralised acting (algo-spec §9: 7–13, 16, 24–26, 28).
+"""Learner update, Mac-JERT targets and decentralised acting (docs/algorithm.md §10 tests 7–13,
+16, 24–26, 28).
 
 Crafted cases use a tabular agent: the observation is a one-hot row index and Q is that row of
 a parameter table, so every Q value of the test is a number written in the test.

@@ -1,4 +1,5 @@
-"""Mixers: monotonicity, Qatten math, IGM, regulariser, quantiles (algo-spec §9: 1–3, 5, 26)."""
+"""Mixers: monotonicity, Qatten math, IGM, regulariser, quantiles (docs/algorithm.md §10 tests
+1–3, 5, 26)."""
 
 import functools
 import itertools
@@ -157,7 +158,7 @@ def test_qatten_head_init_sum_starts_like_vdn():
 
 
 def test_qatten_matches_hand_written_reference():
-    """Eq. 5 / spec §2.2 recomputed from the raw parameters with numpy."""
+    """Eq. 5 / docs/algorithm.md §3.2 recomputed from the raw parameters with numpy."""
     mixer, params, qs, state, feats = _setup("qatten")
     p = jax.tree.map(np.asarray, params["params"])
     s, u, q = np.asarray(state), np.asarray(feats), np.asarray(qs)

@@ -1,4 +1,5 @@
-"""Agent networks, heads, noisy layers and heterogeneous teams (algo-spec §9 tests 4, 6, 25, 26)."""
+"""Agent networks, heads, noisy layers and heterogeneous teams (docs/algorithm.md §10 tests 4, 6,
+25, 26)."""
 
 import functools
 import math

@@ -1,4 +1,5 @@
-"""End effectors and collision counting of the pymunk reference (sim-spec §2.2, §2.3, §4, §5)."""
+"""End effectors and collision counting of the pymunk reference (docs/simulation.md §4.4, §5,
+§8, §9)."""
 
 import math
 

@@ -1,6 +1,6 @@
-"""The pymunk reference on its own: speeds, turning, walls, pushing (sim-spec §2.3, §2.4, §8.3).
+"""The pymunk reference alone: speeds, turning, walls, pushing (docs/simulation.md §4, §6, §12).
 
-Reference numbers (measured in pybullet, sim-spec §2.3 point 8): straight drives of
+Reference numbers (measured in pybullet, docs/simulation.md §4.5): straight drives of
 0.0237/0.128/0.222/0.326 m take 26/130/224/328 sim steps; turning adds about (|Δθ| − 15°)/3°
 steps (45°: ~10, 90°: ~25, 135°: ~36, 180°: ~54). Tolerances: ±3 sim steps on straight drives
 (the settling tail of the exponential approach), ±5 on turning extras.

@@ -1,4 +1,5 @@
-"""Replay buffers: algo-spec §9 tests 18-23 and 29, plus the flashbax-style buffer contract."""
+"""Replay buffers: docs/algorithm.md §10 tests 18-23 and 29, plus the flashbax-style buffer
+contract."""
 
 import dataclasses
 import functools

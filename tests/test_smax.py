@@ -1,4 +1,4 @@
-"""SMAX adapter, sequence loss (algo-spec §9 tests 13, 14, 22, 28) and the smac_curves command."""
+"""SMAX adapter, sequence loss (docs/algorithm.md §10 tests 13, 14, 22, 28), smac_curves command."""
 
 from __future__ import annotations
 
@@ -227,7 +227,8 @@ def test_the_robot_trainer_refuses_td_lambda():
 
 
 def test_padding_changes_nothing(fake):
-    """Spec test 13: padded steps change neither loss, nor gradients, nor priorities."""
+    """Test 13 (docs/algorithm.md §10): padded steps change neither loss, nor gradients, nor
+    priorities."""
     tr, params = fake
     ep = _episodes(jax.random.key(1), end=4, terminal=True)
     junk = _episodes(jax.random.key(2), end=4, terminal=True)
@@ -248,7 +249,8 @@ def test_padding_changes_nothing(fake):
 
 
 def test_done_alignment_terminal_flag(fake):
-    """Spec test 14: bootstrapping stops on the post-step flag; shifting it changes the loss."""
+    """Test 14 (docs/algorithm.md §10): bootstrapping stops on the post-step flag; shifting it
+    changes the loss."""
     tr, params = fake
     ep = _episodes(jax.random.key(3), end=T, terminal=False)  # truncated: bootstraps at T
     base = _loss_and_grads(tr, params, ep)[0]
@@ -391,7 +393,8 @@ def test_episode_priority_formula():
 
 
 def test_learn_step_vmap_over_seeds_matches_single():
-    """Spec test 28 (learner half): seed k in vmap(learn_step) equals learn_step alone."""
+    """Test 28 of docs/algorithm.md §10 (learner half): seed k in vmap(learn_step) equals
+    learn_step alone."""
     tr = _fake_trainer()
     keys = jax.random.split(jax.random.key(9), 2)
 
@@ -543,7 +546,8 @@ def test_smax_metrics_tell_divergence_from_not_learning_yet(env3m):
 
 @pytest.mark.slow
 def test_vmap_seeds_match_separate_runs(env3m):
-    """Spec test 28 (whole loop): seed k inside jit(vmap(train)) equals jit(train) with seed k."""
+    """Test 28 of docs/algorithm.md §10 (whole loop): seed k inside jit(vmap(train)) equals
+    jit(train) with seed k."""
     cfg = preset("qrainbow", task="smac", replay__batch_size=4)
     tr = sequence.build_trainer(cfg, env3m, sequence.LoopSettings(n_envs=4, capacity=16))
     keys = jax.random.split(jax.random.key(3), 2)

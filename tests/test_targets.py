@@ -1,5 +1,5 @@
-"""Targets and losses on plain arrays: golden numbers computed by hand (algo-spec §9 tests 8, 9,
-11, 12, 16, 22, 26), each checked with and without jit."""
+"""Targets and losses on plain arrays: golden numbers computed by hand (docs/algorithm.md §10
+tests 8, 9, 11, 12, 16, 22, 26), each checked with and without jit."""
 
 import jax
 import jax.numpy as jnp

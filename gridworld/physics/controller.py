@@ -1,4 +1,4 @@
-"""The reference's per-sim-step waypoint controller (sim-spec §2.3 points 5-7) on pymunk joints.
+"""The reference's per-sim-step waypoint controller (docs/simulation.md §4.2-4.4) on pymunk joints.
 
 Each sim step, after physics: detect whether the robot stopped (moved < 0.5 mm and turned < 1°
 in the last step, or has been turning for > 100 steps), check collisions once the robot is more

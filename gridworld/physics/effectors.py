@@ -1,4 +1,4 @@
-"""End-effector actions as the reference does them (sim-spec §2.2), as discrete teleports.
+"""End-effector actions as the reference does them (docs/simulation.md §5), as discrete teleports.
 
 * pick-up ray: 4.4 cm from the planned final front point along the final heading; hits a free cube.
 * lift: the cube becomes a shape of the robot, centre 0.0665 m ahead of the origin (lifting).

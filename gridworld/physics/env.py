@@ -1,13 +1,13 @@
 """Macro-action environment over the pymunk world: the grid world's interface, continuous physics.
 
 One ``step`` gives every deciding robot a new macro-action (a target point and an end-effector
-channel), then runs 1/240 s sim steps (physics, then every robot's reference controller) until
-at least one robot is idle; every idle robot then decides (the grid world's asynchronous rule:
-all idle robots decide together). Rewards, episode end and metrics follow sim-spec §4-§5: own
+channel), then runs 1/240 s sim steps (physics, then every robot's reference controller) until at
+least one robot is idle; every idle robot then decides (the grid world's asynchronous rule: all idle
+robots decide together). Rewards, episode end and metrics follow docs/simulation.md §8-§9: own
 deliveries +1, obstacle -0.25, robot -1.0, 2.0 x shortest-path progress (lifting: carried cube,
 throwing: thrown cube, pushing: every free cube credited to the nearest robot if it pushes),
-pointless drop -0.25; done when every cube is delivered (rescued) or after 100 x N robot
-decisions without a delivery; the clock counts sim steps (seconds = steps / 240).
+pointless drop -0.25; done when every cube is delivered (rescued) or after 100 x N robot decisions
+without a delivery; the clock counts sim steps (seconds = steps / 240).
 
 Usage::
 

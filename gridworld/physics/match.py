@@ -1,6 +1,6 @@
 """Dynamics match: the same macro-actions and episodes in the grid world and the pymunk reference.
 
-Two comparisons (sim-spec §8.3):
+Two comparisons (docs/simulation.md §12):
 
 * **Macro-actions** (fixed sequences, one robot of each type in each layout, with the layout's
   cubes): a grid episode is driven by a fixed mix of scripted-heuristic and uniform random

@@ -1,4 +1,4 @@
-"""Shortest-path motion plans of the reference (sim-spec §2.3 points 1-4, §3.3-3.4), on a fine grid.
+"""Shortest-path motion plans of the reference (docs/simulation.md §4.1), on a fine grid.
 
 The physics reference plans the way pybullet's reference does, at its 96 px/m map resolution,
 with full knowledge of the static layout (this environment checks dynamics, not partial

@@ -3,7 +3,8 @@
 Units are metres, seconds and kilograms in the reference's world frame (origin at the room
 centre, x along the room length, headings counter-clockwise from +x). The static geometry comes
 from ``gridworld.layouts`` so the physics and the grid world share one definition of every wall,
-divider and fillet. The numbers of the reference (sim-spec §0, §2.1, §8) are collected here.
+divider and fillet. The numbers of the reference (docs/simulation.md §1, §3.1, §12) are
+collected here.
 
 Contacts are recorded with ``space.on_collision`` pre-solve callbacks: after every ``step`` the
 world knows which robots touched an obstacle and which pairs of robots touched (a robot's hook

@@ -5,6 +5,8 @@
     python -m experiments.check_dynamics --full     # 20 actions each, every layout x team episode,
                                                     # replayed and closed loop (~26 min here)
     python -m experiments.check_dynamics --quick    # SmallEmpty only
+    python -m experiments.check_dynamics --from-json benchmarks/results/dynamics_match.json
+        # re-derive causes, summaries and tables from stored records (seconds, no simulation)
 
 Writes ``benchmarks/results/dynamics_match.json`` (every record with its mismatch cause, the
 summaries, the tolerances) and ``benchmarks/results/dynamics_match.md`` (the tables), and prints
@@ -314,9 +316,22 @@ def main(argv: list[str] | None = None) -> None:
         "delivering every cube or by the inactivity rule)",
     )
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--from-json",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="re-derive the causes, summaries and tables of the records in PATH (a "
+        "dynamics_match.json) with the present classification, without simulating",
+    )
     args = parser.parse_args(argv)
     if args.max_decisions < 1:
         parser.error(f"--max-decisions={args.max_decisions}: must be a positive integer")
+    if args.from_json is not None:
+        if not args.from_json.is_file():
+            parser.error(f"--from-json {args.from_json}: no such file")
+        write_report(*records_from_json(args.from_json), args.out)
+        return
     _cache()
     t0 = time.time()
     layouts = ("SmallEmpty",) if args.quick else LAYOUTS
@@ -332,8 +347,32 @@ def main(argv: list[str] | None = None) -> None:
     seconds = time.time() - t0
     given = sys.argv[1:] if argv is None else list(argv)
     command = " ".join(["python -m experiments.check_dynamics", *given])
+    write_report(macros, episodes, command, seconds, max_decisions, args.out)
+
+
+def records_from_json(path: Path) -> tuple[list, list, str, float, int]:
+    """(macro records, episode records, command, seconds, max decisions) of a stored report.
+
+    The stored causes are dropped: they are recomputed by the present ``MacroRecord.cause``.
+    """
+    data = json.loads(path.read_text())
+    macros = []
+    for row in data["macro_actions"]:
+        fields = {k: v for k, v in row.items() if k != "cause"}
+        fields["grid_end"], fields["physics_end"] = (
+            tuple(fields["grid_end"]),
+            tuple(fields["physics_end"]),
+        )
+        macros.append(M.MacroRecord(**fields))
+    episodes = [M.EpisodeRecord(**row) for row in data["episodes"]]
+    FAILURES[:] = data.get("failures", [])
+    return macros, episodes, data["command"], data["seconds"], data["max_decisions"]
+
+
+def write_report(macros, episodes, command: str, seconds: float, max_decisions: int, out: Path):
+    """Write ``dynamics_match.{json,md}`` under ``out`` and print the markdown."""
     md = markdown(macros, episodes, command, seconds, max_decisions)
-    args.out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     payload = {
         "command": command,
         "seconds": seconds,
@@ -345,8 +384,8 @@ def main(argv: list[str] | None = None) -> None:
         "episodes": [M.as_dict(r) for r in episodes],
         "failures": FAILURES,
     }
-    (args.out / "dynamics_match.json").write_text(json.dumps(payload, indent=1))
-    (args.out / "dynamics_match.md").write_text(md)
+    (out / "dynamics_match.json").write_text(json.dumps(payload, indent=1))
+    (out / "dynamics_match.md").write_text(md)
     print(md)
 
 

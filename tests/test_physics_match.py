@@ -7,6 +7,7 @@ sequence in SmallEmpty and one closed-loop rescue episode; the full layout x rob
 and the closed-loop episodes of the other teams run with ``-m slow``.
 """
 
+import json
 import math
 
 import numpy as np
@@ -181,19 +182,27 @@ def test_mismatch_causes_of_hand_built_records(changes, cause):
     assert _record(**changes).cause() == cause
 
 
-def test_the_report_records_keep_their_causes():
+def test_the_report_records_keep_their_causes(tmp_path, capsys):
     """The stored --full report's 480 macro-actions classify as they did when it was written
-    (the bucket bounds were set from them), and none is unexplained."""
-    import dataclasses
-    import json
+    (the bucket bounds were set from them), none is unexplained, and re-deriving the report from
+    its records (``--from-json``) gives the committed files: they are not stale."""
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks/results/dynamics_match.json"
-    rows = json.loads(path.read_text())["macro_actions"]
-    names = {f.name for f in dataclasses.fields(M.MacroRecord)}
-    for row in rows:
-        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in row.items() if k in names}
-        assert M.MacroRecord(**fields).cause() == row["cause"] != "unexplained", row
+    from experiments import check_dynamics
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks/results"
+    macros, *_ = check_dynamics.records_from_json(results / "dynamics_match.json")
+    stored = json.loads((results / "dynamics_match.json").read_text())
+    assert len(macros) == len(stored["macro_actions"]) == 480
+    for record, row in zip(macros, stored["macro_actions"], strict=True):
+        assert record.cause() == row["cause"] != "unexplained", row
+    check_dynamics.main(
+        ["--from-json", str(results / "dynamics_match.json"), "--out", str(tmp_path)]
+    )
+    capsys.readouterr()
+    assert json.loads((tmp_path / "dynamics_match.json").read_text()) == stored
+    md = (results / "dynamics_match.md").read_text()
+    assert (tmp_path / "dynamics_match.md").read_text() == md
 
 
 def test_a_target_inside_the_standoff_is_a_documented_backup(lifting_small):

@@ -93,10 +93,10 @@ def trained(run: Path) -> None:
     from experiments import checkpoint as ckpt
     from experiments import run_dir as rdir
     from experiments.program import Program
-    from experiments.train import _load_backend
+    from experiments.train import load_backend
 
     rd = rdir.RunDir(run)
-    program = Program(rd.read_config(), _load_backend())
+    program = Program(rd.read_config(), load_backend())
     found = ckpt.restore_latest(rd.checkpoints, program.template(), print)
     if found.runner is None:
         raise SystemExit(f"no complete checkpoint in {rd.checkpoints}")

@@ -135,9 +135,9 @@ def bench_breakdown(args, trainer) -> dict:
 
 def main(argv=None) -> dict:
     args = _args(argv)
-    from experiments.smac_curves import _setup_jax
+    from experiments.smac_curves import setup_jax
 
-    _setup_jax()
+    setup_jax()
     results = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
     results.update(
         reference={"jaxmarl_qmix_3s5z_hidden64_per_seed": JAXMARL_QMIX_3S5Z},

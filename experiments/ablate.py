@@ -162,7 +162,7 @@ def _parse_variants(text: str) -> list[str]:
 
 
 def _as_compare_args(args: argparse.Namespace) -> argparse.Namespace:
-    """The fields ``compare.train_argv`` and ``compare._check_same_run`` read."""
+    """The fields ``compare.train_argv`` and ``compare.check_same_run`` read."""
     return argparse.Namespace(
         scenario=args.task,
         seeds=args.seeds,
@@ -179,7 +179,7 @@ def _stored_sets(sets: Sequence[str]) -> dict[str, str]:
 
 def _check_variant_dir(root: Path, args: argparse.Namespace, name: str) -> None:
     try:
-        compare._check_same_run(root, _as_compare_args(args), BASE_PRESET)
+        compare.check_same_run(root, _as_compare_args(args), BASE_PRESET)
     except compare.CompareError as e:
         raise AblateError(str(e)) from None
     stored = rdir.RunDir(root).read_config().get("set", {})

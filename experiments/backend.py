@@ -1,8 +1,9 @@
 """The real backend of the CLI: :mod:`qrainbow_jax.train` on a :mod:`gridworld` scenario.
 
-The interface (shared with :mod:`experiments.fake_trainer`, see :mod:`experiments.program`):
-``ALGOS``, ``SWEEPABLE``, ``CLI_OWNED``, ``TRAIN_FIELDS``, ``base_learner``, ``make_train``,
-``make_env``, ``build_trainer``, ``hyperparams``, ``greedy_policy``, ``validate``.
+The interface (shared with the test double ``tests/fake_trainer.py``; see
+:mod:`experiments.program`): ``ALGOS``, ``SWEEPABLE``, ``CLI_OWNED``, ``TRAIN_FIELDS``,
+``base_learner``, ``make_train``, ``make_env``, ``build_trainer``, ``hyperparams``,
+``greedy_policy``, ``validate``.
 """
 
 from __future__ import annotations

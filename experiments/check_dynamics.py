@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from gridworld.layouts import LAYOUTS
-from gridworld.physics import match as M
+from gridworld.physics import match
 from gridworld.physics.world import ROBOT_TYPES
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
@@ -61,7 +61,7 @@ KNOWN_MISMATCHES = [
     "(including hook boxes and carried cubes) checked after 5 mm of travel or when stopped. "
     "Every cause except 'unexplained' is a grid-world rule:",
     "",
-    *[f"* **{k}**: {v}." for k, v in M.CAUSES.items() if k != "unexplained"],
+    *[f"* **{k}**: {v}." for k, v in match.CAUSES.items() if k != "unexplained"],
     "",
     "Episodes: robot-robot collisions are body contacts in physics (the 0.06 m wide, 0.095-0.101 "
     "m long footprints touch at origin distances up to ~0.10 m), origins closer than 0.07 m in "
@@ -91,9 +91,9 @@ def _cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-def summarise_macros(records: list[M.MacroRecord], tol: M.Tolerances = M.TOL) -> dict:
+def summarise_macros(records: list[match.MacroRecord], tol: match.Tolerances = match.TOL) -> dict:
     """Per-group statistics of macro-action records."""
-    cell = 1.0 / M.CELLS_PER_METRE
+    cell = 1.0 / match.CELLS_PER_METRE
     same = [r for r in records if r.same_end]
     done = [r for r in same if r.grid_end_kind == "done"]
     dist = np.array([r.end_distance_m / cell for r in done]) if done else np.zeros(0)
@@ -127,15 +127,17 @@ def summarise_macros(records: list[M.MacroRecord], tol: M.Tolerances = M.TOL) ->
     }
 
 
-def cause_counts(records: list[M.MacroRecord], tol: M.Tolerances = M.TOL) -> dict[str, int]:
+def cause_counts(
+    records: list[match.MacroRecord], tol: match.Tolerances = match.TOL
+) -> dict[str, int]:
     """Number of macro-actions per mismatch cause ('' = matched)."""
-    out = {k: 0 for k in ("", *M.CAUSES)}
+    out = {k: 0 for k in ("", *match.CAUSES)}
     for r in records:
         out[r.cause(tol)] += 1
     return out
 
 
-def cause_table(records: list[M.MacroRecord]) -> list[str]:
+def cause_table(records: list[match.MacroRecord]) -> list[str]:
     counts = cause_counts(records)
     n = max(len(records), 1)
     lines = ["| outcome | macro-actions | share |", "|---|---|---|"]
@@ -153,15 +155,15 @@ def _failed(what: str, err: Exception) -> None:
     print(f"  FAILED {msg}", flush=True)
 
 
-def run_macros(layouts, robot_types, seeds, n_actions) -> list[M.MacroRecord]:
+def run_macros(layouts, robot_types, seeds, n_actions) -> list[match.MacroRecord]:
     out = []
     for layout in layouts:
         for robot_type in robot_types:
             t0 = time.time()
             try:
-                jitted = M._Jitted(M.grid_env(layout, (robot_type,)))
+                jitted = match.JittedGridEnv(match.grid_env(layout, (robot_type,)))
                 for seed in seeds:
-                    out += M.macro_sequence(layout, robot_type, seed, n_actions, jitted)
+                    out += match.macro_sequence(layout, robot_type, seed, n_actions, jitted)
             except Exception as e:  # noqa: BLE001 - a broken cell must not hide the others
                 _failed(f"macro {layout} {robot_type}", e)
             print(f"  macro {layout:12s} {robot_type:8s} {time.time() - t0:5.1f} s", flush=True)
@@ -170,7 +172,7 @@ def run_macros(layouts, robot_types, seeds, n_actions) -> list[M.MacroRecord]:
 
 def run_episodes(
     layouts, teams, seeds, max_decisions, closed_loop=(), only=None
-) -> list[M.EpisodeRecord]:
+) -> list[match.EpisodeRecord]:
     """Scripted episodes (open-loop replay; also closed loop for ``closed_loop`` pairs, or for
     every pair when it is None);
     ``only`` restricts the (layout, team name) pairs."""
@@ -183,11 +185,11 @@ def run_episodes(
                 continue
             t0 = time.time()
             try:
-                jitted = M._Jitted(M.grid_env(layout, team))
+                jitted = match.JittedGridEnv(match.grid_env(layout, team))
                 for seed in seeds:
-                    out.append(M.episode(layout, team, seed, max_decisions, jitted))
+                    out.append(match.episode(layout, team, seed, max_decisions, jitted))
                     if closed_loop is None or (layout, name) in closed_loop:
-                        ep = M.episode(layout, team, seed, max_decisions, jitted, replay=False)
+                        ep = match.episode(layout, team, seed, max_decisions, jitted, replay=False)
                         out.append(ep)
             except Exception as e:  # noqa: BLE001
                 _failed(f"episode {layout} {name}", e)
@@ -199,7 +201,7 @@ def _fmt(x: float, digits: int = 2) -> str:
     return f"{x:.{digits}f}"
 
 
-def macro_table(records: list[M.MacroRecord]) -> list[str]:
+def macro_table(records: list[match.MacroRecord]) -> list[str]:
     lines = [
         "| layout | robot | n | same end | both done | end ≤ 1 cell | median / max end (cells) "
         "| median duration ratio | duration within tol | all within tol | same effect | match |",
@@ -232,7 +234,7 @@ def _macro_row(layout: str, robot_type: str, s: dict) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def episode_table(records: list[M.EpisodeRecord]) -> list[str]:
+def episode_table(records: list[match.EpisodeRecord]) -> list[str]:
     lines = [
         "| layout | team | mode | time grid / physics (s) | Δ time "
         "| robot collisions grid / physics | Δ | cubes grid / physics | Δ "
@@ -258,7 +260,7 @@ def episode_table(records: list[M.EpisodeRecord]) -> list[str]:
 
 
 def markdown(macros, episodes, command: str, seconds: float, max_decisions: int) -> str:
-    tol = M.TOL
+    tol = match.TOL
     head = [
         "# Dynamics match: grid world (24 cells/m) vs pymunk reference",
         "",
@@ -363,8 +365,8 @@ def records_from_json(path: Path) -> tuple[list, list, str, float, int]:
             tuple(fields["grid_end"]),
             tuple(fields["physics_end"]),
         )
-        macros.append(M.MacroRecord(**fields))
-    episodes = [M.EpisodeRecord(**row) for row in data["episodes"]]
+        macros.append(match.MacroRecord(**fields))
+    episodes = [match.EpisodeRecord(**row) for row in data["episodes"]]
     FAILURES[:] = data.get("failures", [])
     return macros, episodes, data["command"], data["seconds"], data["max_decisions"]
 
@@ -377,11 +379,11 @@ def write_report(macros, episodes, command: str, seconds: float, max_decisions: 
         "command": command,
         "seconds": seconds,
         "max_decisions": max_decisions,
-        "tolerances": M.as_dict(M.TOL),
-        "causes": M.CAUSES,
+        "tolerances": match.as_dict(match.TOL),
+        "causes": match.CAUSES,
         "macro_summary": summarise_macros(macros),
-        "macro_actions": [M.as_dict(r) | {"cause": r.cause()} for r in macros],
-        "episodes": [M.as_dict(r) for r in episodes],
+        "macro_actions": [match.as_dict(r) | {"cause": r.cause()} for r in macros],
+        "episodes": [match.as_dict(r) for r in episodes],
         "failures": FAILURES,
     }
     (out / "dynamics_match.json").write_text(json.dumps(payload, indent=1))

@@ -142,7 +142,7 @@ def train_argv(args: argparse.Namespace, algo: str, sets: Sequence[str], root: P
     return argv
 
 
-def _check_same_run(root: Path, args: argparse.Namespace, algo: str) -> None:
+def check_same_run(root: Path, args: argparse.Namespace, algo: str) -> None:
     """Refuse to resume a run directory made for another comparison."""
     stored = rdir.RunDir(root).read_config()
     want = {
@@ -338,8 +338,8 @@ def expected_config(args: argparse.Namespace, algo: str, sets: Sequence[str]) ->
     cli = {name: getattr(ns, name) for name in st.OPTIONS}
     cli["set"] = st.parse_assignments(ns.set, "--set")
     cli["sweep"] = {}
-    resolved = st.resolve(cli, None, train._load_backend())  # noqa: SLF001
-    return json.loads(json.dumps({k: resolved[k] for k in CONFIG_KEYS}, default=rdir._json_default))  # noqa: SLF001
+    resolved = st.resolve(cli, None, train.load_backend())
+    return json.loads(json.dumps({k: resolved[k] for k in CONFIG_KEYS}, default=rdir.json_default))
 
 
 def config_differences(stored: Any, want: Any, prefix: str = "") -> tuple[list[str], list[str]]:
@@ -448,7 +448,7 @@ def _validate(args: argparse.Namespace) -> tuple[list[str], dict[str, list[str]]
     runs = args.runs or Path("runs") / f"compare_{args.scenario}_{args.steps}"
     for algo in algos:
         if (runs / algo / "config.json").is_file():
-            _check_same_run(runs / algo, args, algo)
+            check_same_run(runs / algo, args, algo)
     return algos, sets, runs
 
 

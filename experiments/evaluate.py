@@ -113,12 +113,12 @@ def main(argv: Sequence[str] | None = None, backend: Any = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:
         return int(e.code or 0)
-    from experiments.train import _load_backend, enable_compilation_cache
+    from experiments.train import enable_compilation_cache, load_backend
 
     enable_compilation_cache()
     try:
         opts = _check(args)
-        backend = backend or _load_backend()
+        backend = backend or load_backend()
         rd = rdir.RunDir(args.run_dir)
         resolved = rd.read_config()
         from experiments.program import Program

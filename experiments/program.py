@@ -6,7 +6,7 @@ key), ``make_env(scenario, env_overrides) -> (env, env_params)``,
 ``hyperparams(learner_cfg, train_cfg) -> pytree`` (one setting) and
 ``greedy_policy(trainer, member_runner) -> policy(key, obs, state, env)``, optionally
 ``validate(learner_cfg, train_cfg, options)``. The real one is :mod:`experiments.backend`; the
-tests use :mod:`experiments.fake_trainer`. The trainer's functions act on ONE member:
+tests use ``tests/fake_trainer.py``. The trainer's functions act on ONE member:
 ``init(key, hparams) -> runner``, ``run_chunk(runner, n) -> (runner, metrics[T])``,
 ``evaluate(runner, key, n_episodes) -> metrics[E]``; this module adds the [K, S] axes.
 

@@ -108,11 +108,16 @@ def write_json(path: Path, data: Any) -> None:
     """Write JSON atomically (temporary file + rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, default=_json_default) + "\n")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, default=json_default) + "\n")
     os.replace(tmp, path)
 
 
-def _json_default(x: Any) -> Any:
+def json_default(x: Any) -> Any:
+    """``json.dumps(default=...)`` hook: numpy scalars and arrays as Python values, paths as str.
+
+    Raises:
+        TypeError: ``x`` is none of these.
+    """
     import numpy as np
 
     if isinstance(x, np.generic):

@@ -250,7 +250,7 @@ def apply_overrides(
             env[field] = parse_scalar(raw, env_defaults[field], key)
     try:
         if learner_set:
-            learner = qc._apply(learner, learner_set)  # noqa: SLF001 - typed values, validated
+            learner = qc.with_values(learner, learner_set)  # typed values, validated
         train = backend.make_train(learner, {**owned, **train_set})
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None

@@ -169,7 +169,8 @@ def _override_problem(items: list[str], algos) -> str | None:
     return None
 
 
-def _setup_jax() -> None:
+def setup_jax() -> None:
+    """Enable jax's persistent compilation cache in ``.cache/jax`` unless one is set already."""
     import jax
 
     if jax.config.jax_compilation_cache_dir:  # already set (e.g. by tests/conftest.py)
@@ -500,7 +501,7 @@ def _merge(jpath: Path, results: dict, m, a, rec) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    _setup_jax()
+    setup_jax()
     args.out.mkdir(parents=True, exist_ok=True)
     jpath = args.out / "smax_winrates.json"
     if args.report_only:

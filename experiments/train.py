@@ -132,7 +132,12 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def _load_backend() -> Any:
+def load_backend() -> Any:
+    """The real trainer backend, :mod:`experiments.backend` (imported on first use).
+
+    Raises:
+        settings.ConfigError: the backend cannot be imported (for example jax is missing).
+    """
     try:
         from experiments import backend
     except ImportError as e:
@@ -212,7 +217,7 @@ def _resolve_resume(args: argparse.Namespace, backend: Any) -> dict[str, Any]:
 def _jsonable(x: Any) -> Any:
     import json
 
-    return json.loads(json.dumps(x, default=rdir._json_default))  # noqa: SLF001
+    return json.loads(json.dumps(x, default=rdir.json_default))
 
 
 def main(
@@ -227,7 +232,7 @@ def main(
     (``"saved"``): tests raise from it to simulate a kill.
     """
     try:
-        sweepable = tuple((backend or _load_backend()).SWEEPABLE)
+        sweepable = tuple((backend or load_backend()).SWEEPABLE)
     except (ImportError, ValueError, AttributeError):
         sweepable = ()
     parser = build_parser(sweepable)
@@ -237,7 +242,7 @@ def main(
         return int(e.code or 0)
     enable_compilation_cache()
     try:
-        backend = backend or _load_backend()
+        backend = backend or load_backend()
         if args.resume is not None:
             resolved = _resolve_resume(args, backend)
             root, resume = args.resume, True

@@ -12,15 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gridworld import constants as C
+from gridworld import constants
 from gridworld.types import EnvParams, EnvStatic, State
 
-DELTAS = jnp.asarray(C.HEADING_DELTAS)  # i32[8, 2]
-STEP_COST = jnp.asarray(C.HEADING_STEP_COST)  # i32[8]
-ANGLE_STEPS = jnp.asarray(C.ANGLE_STEPS)  # i32[8, 8]
-TURN_COST = jnp.asarray(C.TURN_COST)  # f32[8, 8]
+DELTAS = jnp.asarray(constants.HEADING_DELTAS)  # i32[8, 2]
+STEP_COST = jnp.asarray(constants.HEADING_STEP_COST)  # i32[8]
+ANGLE_STEPS = jnp.asarray(constants.ANGLE_STEPS)  # i32[8, 8]
+TURN_COST = jnp.asarray(constants.TURN_COST)  # f32[8, 8]
 _LUT = np.zeros(9, dtype=np.int32)
-for _h, (_dr, _dc) in enumerate(C.HEADING_DELTAS):
+for _h, (_dr, _dc) in enumerate(constants.HEADING_DELTAS):
     _LUT[(_dr + 1) * 3 + (_dc + 1)] = _h
 DIR_LUT = jnp.asarray(_LUT)  # i32[9] heading of a unit move, by (dr + 1) * 3 + (dc + 1)
 
@@ -45,7 +45,7 @@ def blocked_cell(st: EnvStatic, params: EnvParams, variant: jax.Array, rc: jax.A
 def free_cube_at(state: State, rc: jax.Array) -> jax.Array:
     """bool[..., M] which free cubes sit on cells rc i32[..., 2]."""
     same = jnp.all(state.cube_pos == rc[..., None, :], axis=-1)
-    return same & (state.cube_status == C.CUBE_FREE)
+    return same & (state.cube_status == constants.CUBE_FREE)
 
 
 def heading_towards(src: jax.Array, dst: jax.Array, fallback: jax.Array) -> jax.Array:
@@ -83,9 +83,9 @@ def _trace_impl(st: EnvStatic, rows, rows_end, start, head, go):
         switch = jnp.where(~second & at_stop & ~done, k, switch)
         second = second | at_stop
         d = jnp.where(second[:, None], jnp.take_along_axis(rows_end, idx, axis=1), d_stop)
-        d_nb = jnp.where(in_room(st, nb), d[:, :8], C.UNREACHABLE)
+        d_nb = jnp.where(in_room(st, nb), d[:, :8], constants.UNREACHABLE)
         d_cur = d[:, 8:]  # [R, 1]
-        opt = (d_nb + STEP_COST == d_cur) & (d_cur < C.UNREACHABLE)
+        opt = (d_nb + STEP_COST == d_cur) & (d_cur < constants.UNREACHABLE)
         best = jnp.argmin(jnp.where(opt, ANGLE_STEPS[h], 99), axis=1)
         ok = jnp.take_along_axis(opt, best[:, None], axis=1)[:, 0] & ~done
         nxt = jnp.take_along_axis(nb, best[:, None, None], axis=1)[:, 0]
@@ -152,7 +152,7 @@ def _stop_offsets(st: EnvStatic) -> tuple[np.ndarray, np.ndarray]:
     """(i32[N, K, 2], bool[N, K]) stop cells relative to the target: the cells from which the
     target lies on the pick-up cells along the heading that faces it (K = 8 headings x slots)."""
     k = np.asarray(st.pick_k)  # [N, 8, S]
-    off = -k[..., None] * np.asarray(C.HEADING_DELTAS)[None, :, None, :]  # [N, 8, S, 2]
+    off = -k[..., None] * np.asarray(constants.HEADING_DELTAS)[None, :, None, :]  # [N, 8, S, 2]
     n = k.shape[0]
     return off.reshape(n, -1, 2).astype(np.int32), (k >= 0).reshape(n, -1)
 
@@ -172,7 +172,8 @@ def _stop_goal(st: EnvStatic, params: EnvParams, state: State, target: jax.Array
     stops at the first path cell within round(s) of T, as before."""
     res = st.cells_per_metre
     s_m = jnp.asarray(
-        [(C.END_EFFECTOR[t] + C.STANDOFF_EXTRA) * res for t in st.robot_types], jnp.float32
+        [(constants.END_EFFECTOR[t] + constants.STANDOFF_EXTRA) * res for t in st.robot_types],
+        jnp.float32,
     )
     off, valid = _stop_offsets(st)
     cls = jnp.asarray(st.cls)
@@ -184,7 +185,7 @@ def _stop_goal(st: EnvStatic, params: EnvParams, state: State, target: jax.Array
     cand = target[:, None, :] + jnp.asarray(off)  # [N, K, 2]
     cf = flat(st, cand)
     ok = jnp.asarray(valid) & in_room(st, cand) & params.free[cls[:, None], v, cf]
-    ok = ok & (params.dist[cls[:, None], v, cf, here[:, None]] < C.UNREACHABLE)
+    ok = ok & (params.dist[cls[:, None], v, cf, here[:, None]] < constants.UNREACHABLE)
     err = jnp.sum((cand - ideal[:, None, :]) ** 2, axis=-1)
     err = jnp.where(ok, err, jnp.inf)
     best = jnp.argmin(err, axis=1)
@@ -224,7 +225,7 @@ def plan(
     """Start the macro-actions of the deciding robots (``state.decide``) from flat actions."""
     s, n = st.map_size, st.n_robots
     dec = state.decide
-    chan = jnp.asarray([C.N_ACTION_CHANNELS[t] for t in st.robot_types], jnp.int32)
+    chan = jnp.asarray([constants.N_ACTION_CHANNELS[t] for t in st.robot_types], jnp.int32)
     a = jnp.clip(actions.astype(jnp.int32), 0, 2 * s * s - 1)
     ch = jnp.minimum(a // (s * s), chan - 1)
     i, j = (a % (s * s)) // s, a % s
@@ -241,8 +242,10 @@ def plan(
     last_head = heading_towards(state.pos, stop_cell, state.head)
     face = heading_towards(stop_cell, target, last_head)
     has, _ = pickable(st, state, stop_cell, face)
-    draw = jax.random.normal(key, (n, 2)) * jnp.array([C.THROW_BACK_STD, C.THROW_LATERAL_STD])
-    draw = draw + jnp.array([C.THROW_BACK_MEAN, 0.0])
+    draw = jax.random.normal(key, (n, 2)) * jnp.array(
+        [constants.THROW_BACK_STD, constants.THROW_LATERAL_STD]
+    )
+    draw = draw + jnp.array([constants.THROW_BACK_MEAN, 0.0])
 
     def pick(new, old):
         m = dec.reshape(dec.shape + (1,) * (new.ndim - 1))
@@ -353,7 +356,7 @@ def kept_cube(st: EnvStatic, state: State) -> jax.Array:
     so it can take it from any of the 8 headings (a diagonal arrival puts it at the front)."""
     tid = jnp.asarray(st.type_id)
     r = jnp.arange(st.n_robots)
-    can = (tid != C.PUSHING) & ~((tid == C.LIFTING) & (state.carrying >= 0))
+    can = (tid != constants.PUSHING) & ~((tid == constants.LIFTING) & (state.carrying >= 0))
     can = can & state.active & state.armed & (state.channel == 1)
     stop_cell = state.path[r, state.path_stop]
     face = heading_towards(
@@ -365,7 +368,7 @@ def kept_cube(st: EnvStatic, state: State) -> jax.Array:
 
 def _free_for(st: EnvStatic, state: State, keep: jax.Array) -> jax.Array:
     """bool[N, M]: the free cubes each robot pushes (all but its kept cube)."""
-    free = state.cube_status == C.CUBE_FREE
+    free = state.cube_status == constants.CUBE_FREE
     return free[None, :] & (jnp.arange(st.n_cubes)[None, :] != keep[:, None])
 
 
@@ -407,9 +410,8 @@ def move_robots(st: EnvStatic, params: EnvParams, state: State):
     turn = moving & (want != state.head) & (budget >= tc)
     head = jnp.where(turn, want, state.head)
     budget = budget - jnp.where(turn, tc, 0.0)
-    mc = (C.SIM_STEPS_PER_METRE / st.cells_per_metre) * jnp.asarray(C.HEADING_LENGTH, jnp.float32)[
-        want
-    ]
+    move_len = jnp.asarray(constants.HEADING_LENGTH, jnp.float32)[want]
+    mc = (constants.SIM_STEPS_PER_METRE / st.cells_per_metre) * move_len
     try_move = moving & (head == want) & (budget >= mc)
     new = jnp.where(try_move[:, None], nxt, state.pos)
     hit_obs = try_move & _body_hits_obstacle(st, params, state, new, head)

@@ -10,16 +10,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from gridworld import constants as C
-from gridworld import dynamics as D
+from gridworld import constants, dynamics
 from gridworld.types import EnvParams, EnvStatic, State
 
 
 def _first_free(st, params, state, cells, slot_ok, ignore):
     """(found bool[N], cell i32[N, 2]): per robot, the first of cells i32[N, K, 2] that is in
     the room, no obstacle, and holds no free cube other than cube ``ignore`` i32[N]."""
-    cubes = D.free_cube_at(state, cells) & (jnp.arange(st.n_cubes) != ignore[:, None, None])
-    ok = slot_ok & ~D.blocked_cell(st, params, state.variant, cells) & ~cubes.any(axis=-1)
+    cubes = dynamics.free_cube_at(state, cells) & (jnp.arange(st.n_cubes) != ignore[:, None, None])
+    ok = slot_ok & ~dynamics.blocked_cell(st, params, state.variant, cells) & ~cubes.any(axis=-1)
     first = jnp.argmax(ok, axis=1)
     return ok.any(axis=1), jnp.take_along_axis(cells, first[:, None, None], axis=1)[:, 0]
 
@@ -28,7 +27,7 @@ def _drop_cells(st, state):
     """(cells i32[N, K, 2], slot_ok bool[N, K]): from DROP_AHEAD back towards the robot."""
     kmax = int(st.drop_k.max())
     ks = jnp.arange(kmax, 0, -1)
-    cells = state.pos[:, None, :] + ks[None, :, None] * D.DELTAS[state.head][:, None, :]
+    cells = state.pos[:, None, :] + ks[None, :, None] * dynamics.DELTAS[state.head][:, None, :]
     dk = jnp.asarray(st.drop_k)[jnp.arange(st.n_robots), state.head]
     return cells, ks[None, :] <= dk[:, None]
 
@@ -49,7 +48,7 @@ def _throw_cells(st, state):
 
 def _fields(st, params, state, rc):
     """f32[N] receptacle distance of cells rc i32[N, 2] in each robot's own C-space."""
-    return params.recep_field[jnp.asarray(st.cls), state.variant, D.flat(st, rc)]
+    return params.recep_field[jnp.asarray(st.cls), state.variant, dynamics.flat(st, rc)]
 
 
 def end_effectors(st, params, state, normal, drop_now, fire, pick):
@@ -63,36 +62,42 @@ def end_effectors(st, params, state, normal, drop_now, fire, pick):
     carrying = carried >= 0
     held = jnp.maximum(carried, 0)
     now = _fields(st, params, state, state.cube_pos[held])
-    credit = (tid == C.LIFTING) & carrying & normal
-    rew = jnp.where(credit, C.PARTIAL_SCALE * (state.carry_ref - now), 0.0)
+    credit = (tid == constants.LIFTING) & carrying & normal
+    rew = jnp.where(credit, constants.PARTIAL_SCALE * (state.carry_ref - now), 0.0)
     ref = jnp.where(credit, now, state.carry_ref)
     types = set(st.type_id.tolist())  # static: skip the searches of absent robot types
     no_cell = (jnp.zeros((n,), bool), state.pos)
     found_d, drop_cell = no_cell
-    if C.LIFTING in types:
+    if constants.LIFTING in types:
         found_d, drop_cell = _first_free(st, params, state, *_drop_cells(st, state), held)
-    drop = (tid == C.LIFTING) & carrying & drop_now & found_d
-    lift = (tid == C.LIFTING) & ~carrying & fire
-    lift_cell = state.pos + D.step_delta(
+    drop = (tid == constants.LIFTING) & carrying & drop_now & found_d
+    lift = (tid == constants.LIFTING) & ~carrying & fire
+    lift_cell = state.pos + dynamics.step_delta(
         st, jnp.asarray(st.carry_k)[jnp.arange(n), state.head], state.head
     )
     found_t, land = no_cell
-    if C.THROWING in types:
+    if constants.THROWING in types:
         found_t, land = _first_free(st, params, state, *_throw_cells(st, state), pick)
-    throw = (tid == C.THROWING) & fire & found_t
-    rescue = (tid == C.RESCUE) & fire
+    throw = (tid == constants.THROWING) & fire & found_t
+    rescue = (tid == constants.RESCUE) & fire
     cell = jnp.where(drop[:, None], drop_cell, jnp.where(lift[:, None], lift_cell, land))
-    lands = params.deliver[state.variant, D.flat(st, cell)]
-    status = jnp.where(lift, C.CUBE_CARRIED, jnp.where(lands, C.CUBE_DONE, C.CUBE_FREE))
-    status = jnp.where(rescue, C.CUBE_DONE, status)
+    lands = params.deliver[state.variant, dynamics.flat(st, cell)]
+    status = jnp.where(
+        lift, constants.CUBE_CARRIED, jnp.where(lands, constants.CUBE_DONE, constants.CUBE_FREE)
+    )
+    status = jnp.where(rescue, constants.CUBE_DONE, status)
     target = jnp.where(drop, carried, jnp.where(lift | throw | rescue, pick, m))
     moves = drop | lift | throw
     cube_pos = state.cube_pos.at[jnp.where(moves, target, m)].set(cell, mode="drop")
     cube_status = state.cube_status.at[target].set(status, mode="drop")
     before = _fields(st, params, state, state.cube_pos[pick])
-    rew = rew + jnp.where(drop, jnp.where(lands, C.SUCCESS_REWARD, -C.POINTLESS_DROP_PENALTY), 0)
-    rew = rew + jnp.where(throw, C.PARTIAL_SCALE * (before - _fields(st, params, state, land)), 0)
-    rew = rew + jnp.where((throw & lands) | rescue, C.SUCCESS_REWARD, 0.0)
+    rew = rew + jnp.where(
+        drop, jnp.where(lands, constants.SUCCESS_REWARD, -constants.POINTLESS_DROP_PENALTY), 0
+    )
+    rew = rew + jnp.where(
+        throw, constants.PARTIAL_SCALE * (before - _fields(st, params, state, land)), 0
+    )
+    rew = rew + jnp.where((throw & lands) | rescue, constants.SUCCESS_REWARD, 0.0)
     ref = jnp.where(lift, _fields(st, params, state, lift_cell), ref)
     delivered = ((drop | throw) & lands) | rescue
     state = state.replace(
@@ -110,23 +115,23 @@ def finish_robots(st, params, state, hit_rob, hit_obs, blocked):
     tid = jnp.asarray(st.type_id)
     act = state.active
     arrived = act & (state.path_idx >= state.path_stop) & ~hit_rob & ~hit_obs & ~blocked
-    face = D.heading_towards(state.pos, state.target, state.head)
-    has, cube = D.pickable(st, state, state.pos, face)
-    lifter_full = (tid == C.LIFTING) & (state.carrying >= 0)
+    face = dynamics.heading_towards(state.pos, state.target, state.head)
+    has, cube = dynamics.pickable(st, state, state.pos, face)
+    lifter_full = (tid == constants.LIFTING) & (state.carrying >= 0)
     ch1 = state.channel == 1
-    fire = arrived & ch1 & state.armed & has & (tid != C.PUSHING) & ~lifter_full
-    ee = jnp.where(lifter_full & ch1, C.DROP_STEPS, 0.0)
-    ee = ee + jnp.where((tid == C.THROWING) & fire, C.THROW_STEPS, 0.0)
-    cost = D.TURN_COST[state.head, face] + C.SETTLE_STEPS + ee
+    fire = arrived & ch1 & state.armed & has & (tid != constants.PUSHING) & ~lifter_full
+    ee = jnp.where(lifter_full & ch1, constants.DROP_STEPS, 0.0)
+    ee = ee + jnp.where((tid == constants.THROWING) & fire, constants.THROW_STEPS, 0.0)
+    cost = dynamics.TURN_COST[state.head, face] + constants.SETTLE_STEPS + ee
     done = arrived & (state.budget >= cost)
     capped = act & ~done & ~hit_rob & ~hit_obs & ~blocked
-    capped = capped & (state.macro_elapsed >= C.MACRO_STEP_CAP)
+    capped = capped & (state.macro_elapsed >= constants.MACRO_STEP_CAP)
     state = state.replace(
         head=jnp.where(done, face, state.head),
         budget=state.budget - jnp.where(done, cost, 0.0),
         macro_sim=state.macro_sim + jnp.where(done, cost, 0.0),
     )
-    state = D.sync_carried(st, state)
+    state = dynamics.sync_carried(st, state)
     normal = done | blocked | capped
     drop_now = (done | blocked) & ch1
     state, rew, delivered = end_effectors(st, params, state, normal, drop_now, fire & done, cube)
@@ -135,17 +140,19 @@ def finish_robots(st, params, state, hit_rob, hit_obs, blocked):
 
 def _push_progress(st, params, before: State, after: State) -> jax.Array:
     """f32[N]: shaped progress of pushed cubes, credited to the nearest robot if it pushes."""
-    if C.PUSHING not in set(st.type_id.tolist()):  # static: nobody is credited
+    if constants.PUSHING not in set(st.type_id.tolist()):  # static: nobody is credited
         return jnp.zeros((st.n_robots,), jnp.float32)
     tid = jnp.asarray(st.type_id)
     moved = jnp.any(after.cube_pos != before.cube_pos, axis=-1)
-    moved = moved & (before.cube_status == C.CUBE_FREE)
+    moved = moved & (before.cube_status == constants.CUBE_FREE)
     d2 = jnp.sum((after.cube_pos[:, None] - after.pos[None]) ** 2, axis=-1)  # [M, N]
     near = jnp.argmin(d2, axis=1)
     cls = jnp.asarray(st.cls)[near]
-    f_old = params.recep_field[cls, before.variant, D.flat(st, before.cube_pos)]
-    f_new = params.recep_field[cls, before.variant, D.flat(st, after.cube_pos)]
-    gain = jnp.where(moved & (tid[near] == C.PUSHING), C.PARTIAL_SCALE * (f_old - f_new), 0.0)
+    f_old = params.recep_field[cls, before.variant, dynamics.flat(st, before.cube_pos)]
+    f_new = params.recep_field[cls, before.variant, dynamics.flat(st, after.cube_pos)]
+    gain = jnp.where(
+        moved & (tid[near] == constants.PUSHING), constants.PARTIAL_SCALE * (f_old - f_new), 0.0
+    )
     return jax.ops.segment_sum(gain, near, num_segments=st.n_robots)
 
 
@@ -154,13 +161,13 @@ def _deliver_free(st, params, state: State):
 
     Returns (state, reward increments f32[N], cubes delivered i32[])."""
     tid = jnp.asarray(st.type_id)
-    inrec = (state.cube_status == C.CUBE_FREE) & params.deliver[
-        state.variant, D.flat(st, state.cube_pos)
+    inrec = (state.cube_status == constants.CUBE_FREE) & params.deliver[
+        state.variant, dynamics.flat(st, state.cube_pos)
     ]
     d2 = jnp.sum((state.cube_pos[:, None] - state.pos[None]) ** 2, axis=-1)
     near = jnp.argmin(d2, axis=1)
-    gain = jnp.where(inrec & (tid[near] == C.PUSHING), C.SUCCESS_REWARD, 0.0)
-    status = jnp.where(inrec, C.CUBE_DONE, state.cube_status)
+    gain = jnp.where(inrec & (tid[near] == constants.PUSHING), constants.SUCCESS_REWARD, 0.0)
+    status = jnp.where(inrec, constants.CUBE_DONE, state.cube_status)
     rew = jax.ops.segment_sum(gain, near, num_segments=st.n_robots)
     return state.replace(cube_status=status), rew, inrec.sum(dtype=jnp.int32)
 
@@ -170,8 +177,8 @@ def primitive_step(st: EnvStatic, params: EnvParams, state: State):
 
     Returns (state, ended bool[N] macro-actions that ended, team reward f32[], delivered i32[]).
     """
-    state, moved, hit_rob, hit_obs, blocked = D.move_robots(st, params, state)
-    pushed = D.push_cubes(st, params, state, moved)
+    state, moved, hit_rob, hit_obs, blocked = dynamics.move_robots(st, params, state)
+    pushed = dynamics.push_cubes(st, params, state, moved)
     rew = _push_progress(st, params, state, pushed)
     state, ended, rew_ee, deliv_ee = finish_robots(st, params, pushed, hit_rob, hit_obs, blocked)
     state, rew_in, deliv_in = _deliver_free(st, params, state)

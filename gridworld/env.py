@@ -12,19 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gridworld import constants as C
-from gridworld import dynamics as D
-from gridworld import effectors as E
-from gridworld import generator as G
-from gridworld import observations as O
-from gridworld import tables as T
+from gridworld import constants, dynamics, effectors, generator, observations, tables
 from gridworld.types import EnvParams, EnvStatic, Observation, State
 
 
 def _ks(length_m: float, res: int, lo: int = 1) -> np.ndarray:
     """i32[8] cells along each heading closest to ``length_m`` metres (at least ``lo``)."""
     return np.array(
-        [max(lo, int(np.floor(length_m * res / ln + 0.5))) for ln in C.HEADING_LENGTH], np.int32
+        [max(lo, int(np.floor(length_m * res / ln + 0.5))) for ln in constants.HEADING_LENGTH],
+        np.int32,
     )
 
 
@@ -33,11 +29,11 @@ def _pick_ks(ee: float, res: int) -> np.ndarray:
     there, reached by a final turn or a diagonal arrival, counts) to the ray's reach."""
     out = np.full((8, 4), -1, np.int32)
     front = _ks(ee, res)
-    hi = (ee + C.PICKUP_RAY + C.CUBE_SIZE / 2) * res
-    for h, ln in enumerate(C.HEADING_LENGTH):
+    hi = (ee + constants.PICKUP_RAY + constants.CUBE_SIZE / 2) * res
+    for h, ln in enumerate(constants.HEADING_LENGTH):
         ks = [k for k in range(int(front[h]), 4 * res) if k * ln <= hi][:4]
         if not ks:
-            ks = [max(1, int(np.floor((ee + C.STANDOFF_EXTRA) * res / ln + 0.5)))]
+            ks = [max(1, int(np.floor((ee + constants.STANDOFF_EXTRA) * res / ln + 0.5)))]
         out[h, : len(ks)] = ks
     return out
 
@@ -52,9 +48,9 @@ def make_static(
     primitive_steps_per_cell: int,
 ) -> tuple[EnvStatic, list[int]]:
     """Static structure of a team; also returns the C-space radius (cells) of each class."""
-    radii = sorted({int(math.floor(C.RADIUS[t] * res)) for t in robot_types})
+    radii = sorted({int(math.floor(constants.RADIUS[t] * res)) for t in robot_types})
     groups = list(dict.fromkeys(robot_types))
-    ee = [C.END_EFFECTOR[t] for t in robot_types]
+    ee = [constants.END_EFFECTOR[t] for t in robot_types]
     st = EnvStatic(
         rows=shape[0],
         cols=shape[1],
@@ -64,18 +60,21 @@ def make_static(
         n_cubes=n_cubes,
         path_slots=int(3.2 * res) + 2,
         robot_types=tuple(robot_types),
-        type_id=np.array([C.ROBOT_TYPES.index(t) for t in robot_types], np.int32),
+        type_id=np.array([constants.ROBOT_TYPES.index(t) for t in robot_types], np.int32),
         group=np.array([groups.index(t) for t in robot_types], np.int32),
-        cls=np.array([radii.index(int(math.floor(C.RADIUS[t] * res))) for t in robot_types]),
+        cls=np.array(
+            [radii.index(int(math.floor(constants.RADIUS[t] * res))) for t in robot_types]
+        ),
         front_k=np.stack([_ks(e, res) for e in ee]),
-        carry_k=np.stack([_ks(C.CARRY_AHEAD, res) for _ in ee]),
-        drop_k=np.stack([_ks(C.DROP_AHEAD, res) for _ in ee]),
+        carry_k=np.stack([_ks(constants.CARRY_AHEAD, res) for _ in ee]),
+        drop_k=np.stack([_ks(constants.DROP_AHEAD, res) for _ in ee]),
         pick_k=np.stack([_pick_ks(e, res) for e in ee]),
         standoff2=np.array(
-            [float(np.floor((e + C.STANDOFF_EXTRA) * res + 0.5)) ** 2 for e in ee], np.float32
+            [float(np.floor((e + constants.STANDOFF_EXTRA) * res + 0.5)) ** 2 for e in ee],
+            np.float32,
         ),
-        collide2=float((C.ROBOT_COLLISION_DISTANCE * res) ** 2),
-        sim_per_primitive=C.SIM_STEPS_PER_METRE / res / primitive_steps_per_cell,
+        collide2=float((constants.ROBOT_COLLISION_DISTANCE * res) ** 2),
+        sim_per_primitive=constants.SIM_STEPS_PER_METRE / res / primitive_steps_per_cell,
         rescue=rescue,
     )
     return st, radii
@@ -84,20 +83,22 @@ def make_static(
 def build_params(
     st: EnvStatic,
     radii: list[int],
-    variants: list[T.VariantGrids],
+    variants: list[tables.VariantGrids],
     gamma_primitive: float,
-    robot_penalty: float = C.ROBOT_PENALTY,
-    obstacle_penalty: float = C.OBSTACLE_PENALTY,
+    robot_penalty: float = constants.ROBOT_PENALTY,
+    obstacle_penalty: float = constants.OBSTACLE_PENALTY,
 ) -> EnvParams:
     """Host precomputation of every table (numpy/scipy), returned as jnp leaves."""
     h, w, res = st.rows, st.cols, st.cells_per_metre
-    free = np.stack([[T.configuration_space(v.obstacle, r) for v in variants] for r in radii])
-    nearest = np.stack([[T.nearest_free(f) for f in fk] for fk in free])
-    dist = np.stack([[T.all_pairs(f) for f in fk] for fk in free])
+    free = np.stack([[tables.configuration_space(v.obstacle, r) for v in variants] for r in radii])
+    nearest = np.stack([[tables.nearest_free(f) for f in fk] for fk in free])
+    dist = np.stack([[tables.all_pairs(f) for f in fk] for fk in free])
     recep = np.stack(
         [
             [
-                T.receptacle_field(dist[k, i], nearest[k, i], free[k, i], v.receptacle_cell, res)
+                tables.receptacle_field(
+                    dist[k, i], nearest[k, i], free[k, i], v.receptacle_cell, res
+                )
                 for i, v in enumerate(variants)
             ]
             for k in range(len(radii))
@@ -105,15 +106,19 @@ def build_params(
     )
     any_free = free.any(axis=0)
     los = np.stack(
-        [T.line_of_sight(v.obstacle, any_free[i].ravel()) for i, v in enumerate(variants)]
+        [tables.line_of_sight(v.obstacle, any_free[i].ravel()) for i, v in enumerate(variants)]
     )
     code = np.stack(
         [
-            np.where(v.obstacle, C.OBSTACLE, np.where(v.receptacle, C.RECEPTACLE, C.FLOOR))
+            np.where(
+                v.obstacle,
+                constants.OBSTACLE,
+                np.where(v.receptacle, constants.RECEPTACLE, constants.FLOOR),
+            )
             for v in variants
         ]
     ).astype(np.uint8)
-    crop = T.crop_offsets(st.map_size)
+    crop = tables.crop_offsets(st.map_size)
     flat = lambda a: jnp.asarray(a.reshape(a.shape[: a.ndim - 2] + (h * w,)))  # noqa: E731
     return EnvParams(
         static_code=flat(code),
@@ -126,9 +131,9 @@ def build_params(
         los=jnp.asarray(los),
         robot_spawn=flat(free & np.stack([v.robot_region for v in variants])[None]),
         cube_spawn=flat(np.stack([v.cube_region for v in variants])),
-        stencil=jnp.asarray(T.camera_stencil(h, w, res)),
+        stencil=jnp.asarray(tables.camera_stencil(h, w, res)),
         crop=jnp.asarray(crop),
-        inv_crop=jnp.asarray(T.inverse_crop(crop)),
+        inv_crop=jnp.asarray(tables.inverse_crop(crop)),
         gamma_primitive=jnp.float32(gamma_primitive),
         robot_penalty=jnp.float32(robot_penalty),
         obstacle_penalty=jnp.float32(obstacle_penalty),
@@ -144,7 +149,7 @@ class GridWorld:
 
     def __init__(
         self,
-        variants: list[T.VariantGrids],
+        variants: list[tables.VariantGrids],
         team: tuple[str, ...],
         cells_per_metre: int,
         n_cubes: int,
@@ -152,8 +157,8 @@ class GridWorld:
         gamma_primitive: float = 0.95,
         primitive_steps_per_cell: int = 1,
         name: str = "custom",
-        robot_penalty: float = C.ROBOT_PENALTY,
-        obstacle_penalty: float = C.OBSTACLE_PENALTY,
+        robot_penalty: float = constants.ROBOT_PENALTY,
+        obstacle_penalty: float = constants.OBSTACLE_PENALTY,
     ):
         shape = variants[0].obstacle.shape
         self.static, radii = make_static(
@@ -192,7 +197,7 @@ class GridWorld:
 
     @property
     def n_action_channels(self) -> tuple[int, ...]:
-        return tuple(C.N_ACTION_CHANNELS[t] for t in self.robot_types)
+        return tuple(constants.N_ACTION_CHANNELS[t] for t in self.robot_types)
 
     @property
     def n_actions(self) -> int:
@@ -217,13 +222,13 @@ class GridWorld:
     # ----- API ----------------------------------------------------------------------------
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[Observation, State]:
         """Random episode: (obs, state); every robot decides."""
-        state = G.random_state(self.static, params, key)
+        state = generator.random_state(self.static, params, key)
         return self.observe_new(params, state)
 
     def observe_new(self, params: EnvParams, state: State) -> tuple[Observation, State]:
         """Write the robots' first camera views into memory and observe (after placing)."""
-        state = O.update_memory(self.static, params, state)
-        return O.observe(self.static, params, state), state
+        state = observations.update_memory(self.static, params, state)
+        return observations.observe(self.static, params, state), state
 
     def place(self, params: EnvParams, pos, head, cubes, variant: int = 0):
         """Hand-placed episode (tests, scripted set-ups): robots at pos [N, 2] with headings
@@ -232,8 +237,8 @@ class GridWorld:
         cubes = np.asarray(cubes, np.int32).reshape(-1, 2)
         cube_pos = np.zeros((m, 2), np.int32)
         cube_pos[: len(cubes)] = cubes
-        status = np.where(np.arange(m) < len(cubes), C.CUBE_FREE, C.CUBE_DONE)
-        state = G.place_state(self.static, variant, pos, head, cube_pos, status)
+        status = np.where(np.arange(m) < len(cubes), constants.CUBE_FREE, constants.CUBE_DONE)
+        state = generator.place_state(self.static, variant, pos, head, cube_pos, status)
         return self._observe_new_jit(params, state)
 
     def step(self, key: jax.Array, state: State, actions: jax.Array, params: EnvParams):
@@ -257,11 +262,11 @@ class GridWorld:
         """``step`` without the auto-reset (``key`` draws the throws): the returned state is the
         ended episode's when terminated | truncated; ``info`` has no ``final_observation``."""
         st = self.static
-        state = D.plan(st, params, state, actions, key)
+        state = dynamics.plan(st, params, state, actions, key)
         state, ended, team_r, team_rd, dur, delivered = _run_until_decision(st, params, state)
-        terminated = jnp.all(state.cube_status == C.CUBE_DONE)
+        terminated = jnp.all(state.cube_status == constants.CUBE_DONE)
         inactivity = jnp.where(delivered > 0, 0, state.inactivity)
-        truncated = ~terminated & (inactivity >= C.INACTIVITY_PER_ROBOT * st.n_robots)
+        truncated = ~terminated & (inactivity >= constants.INACTIVITY_PER_ROBOT * st.n_robots)
         done = terminated | truncated
         ended = ended | done
         reward = jnp.where(ended, state.reward_acc, 0.0)
@@ -271,8 +276,8 @@ class GridWorld:
             active=state.active & ~ended,
             reward_acc=jnp.where(ended, 0.0, state.reward_acc),
         )
-        state = O.update_memory(st, params, state)
-        obs = O.observe(st, params, state)
+        state = observations.update_memory(st, params, state)
+        obs = observations.observe(st, params, state)
         info = self._info(state, team_r, team_rd, dur, ended)
         return obs, state, reward, terminated, truncated, info
 
@@ -291,7 +296,7 @@ class GridWorld:
             "macro_sim_steps": jnp.where(ended, state.macro_sim, 0.0),
             "clock_primitive_steps": state.clock_primitive_steps,
             "clock_sim_steps": clock_sim,
-            "clock_seconds": clock_sim / C.SIM_STEPS_PER_SECOND,
+            "clock_seconds": clock_sim / constants.SIM_STEPS_PER_SECOND,
             "decisions": state.decisions,
             "cubes_delivered": state.cubes_delivered,
             "robot_collisions": state.robot_collisions,
@@ -313,16 +318,16 @@ def _run_until_decision(st: EnvStatic, params: EnvParams, state: State):
     the memories are loop constants). Under ``vmap`` the loop compacts the batch as envs finish
     (``_compacting_while``). Returns (state, ended bool[N], team reward f32[], discounted team
     reward f32[], duration i32[], cubes delivered i32[])."""
-    cap = int(math.ceil(C.MACRO_STEP_CAP / st.sim_per_primitive)) + 8
+    cap = int(math.ceil(constants.MACRO_STEP_CAP / st.sim_per_primitive)) + 8
 
     def cond(c, params, state):
         s, ended, _, _, _, dur, _ = c
-        left = jnp.any(s["cube_status"] != C.CUBE_DONE)
+        left = jnp.any(s["cube_status"] != constants.CUBE_DONE)
         return ~ended.any() & left & (dur < cap)
 
     def body(c, params, state):
         s, _, tr, trd, g, dur, dl = c
-        full, ended, r, d = E.primitive_step(st, params, state.replace(**s))
+        full, ended, r, d = effectors.primitive_step(st, params, state.replace(**s))
         s = {k: getattr(full, k) for k in _LOOP_FIELDS}
         return s, ended, tr + r, trd + g * r, g * params.gamma_primitive, dur + 1, dl + d
 
@@ -524,6 +529,6 @@ def cell_to_action(env: GridWorld, state: State, robot, cell_rc, channel) -> jax
     Inverse of the egocentric action mapping; broadcasts over robot/cell/channel."""
     robot = jnp.asarray(robot)
     inv_crop = jnp.asarray(env._inv_crop)
-    return O.flat_action(
+    return observations.flat_action(
         env.map_size, inv_crop, state.pos[robot], state.head[robot], cell_rc, channel
     )

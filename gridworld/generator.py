@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from gridworld import constants as C
+from gridworld import constants
 from gridworld.types import EnvParams, EnvStatic, State
 
 SPAWN_SEPARATION = 0.10  # metres between robot origins at reset (one robot length)
@@ -93,5 +93,5 @@ def random_state(st: EnvStatic, params: EnvParams, key: jax.Array) -> State:
     score = jax.random.uniform(k_cube, (st.n_cells,)) + jnp.where(ok, 1.0, -jnp.inf)
     top, idx = jax.lax.top_k(score, st.n_cubes)
     cube_pos = jnp.stack([idx // st.cols, idx % st.cols], axis=-1)
-    status = jnp.where(jnp.isfinite(top), C.CUBE_FREE, C.CUBE_DONE)
+    status = jnp.where(jnp.isfinite(top), constants.CUBE_FREE, constants.CUBE_DONE)
     return place_state(st, variant, pos, head, cube_pos, status)

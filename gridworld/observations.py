@@ -9,8 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from gridworld import constants as C
-from gridworld import dynamics as D
+from gridworld import constants, dynamics
 from gridworld.types import EnvParams, EnvStatic, Observation, State
 
 DIST_SCALE = 0.25  # distance channels hold 0.25 * metres (docs/simulation.md §7)
@@ -19,8 +18,10 @@ DIST_SCALE = 0.25  # distance channels hold 0.25 * metres (docs/simulation.md §
 def true_codes(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
     """u8[n] the layout's codes with free cubes drawn (what a camera would see)."""
     code = params.static_code[state.variant]
-    idx = jnp.where(state.cube_status == C.CUBE_FREE, D.flat(st, state.cube_pos), st.n_cells)
-    return code.at[idx].set(jnp.uint8(C.CUBE), mode="drop")
+    idx = jnp.where(
+        state.cube_status == constants.CUBE_FREE, dynamics.flat(st, state.cube_pos), st.n_cells
+    )
+    return code.at[idx].set(jnp.uint8(constants.CUBE), mode="drop")
 
 
 def visible(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
@@ -30,7 +31,7 @@ def visible(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
         win = jax.lax.dynamic_slice(
             params.stencil[head], (st.rows - 1 - pos[0], st.cols - 1 - pos[1]), (st.rows, st.cols)
         )
-        bits = params.los[state.variant, D.flat(st, pos)]
+        bits = params.los[state.variant, dynamics.flat(st, pos)]
         los = ((bits[:, None] >> jnp.arange(8, dtype=jnp.uint8)) & 1).reshape(-1)
         return win.reshape(-1) & (los[: st.n_cells] > 0)
 
@@ -49,29 +50,29 @@ def _body_cells(st: EnvStatic, state: State) -> tuple[jax.Array, jax.Array]:
     kmax = int(st.front_k.max())
     ks = jnp.arange(kmax + 1)
     front = jnp.asarray(st.front_k)[jnp.arange(st.n_robots), state.head]
-    cells = state.pos[:, None, :] + ks[None, :, None] * D.DELTAS[state.head][:, None, :]
-    return cells, (ks[None, :] <= front[:, None]) & D.in_room(st, cells)
+    cells = state.pos[:, None, :] + ks[None, :, None] * dynamics.DELTAS[state.head][:, None, :]
+    return cells, (ks[None, :] <= front[:, None]) & dynamics.in_room(st, cells)
 
 
 def robot_layers(st: EnvStatic, state: State) -> tuple[jax.Array, jax.Array]:
     """(code u8[n] robot group codes, value f32[n] robot map) of all robots at true poses."""
     cells, ok = _body_cells(st, state)
-    idx = jnp.where(ok, D.flat(st, cells), st.n_cells)
-    group = jnp.asarray(st.group, jnp.uint8) + jnp.uint8(C.ROBOT0)
+    idx = jnp.where(ok, dynamics.flat(st, cells), st.n_cells)
+    group = jnp.asarray(st.group, jnp.uint8) + jnp.uint8(constants.ROBOT0)
     code = (
         jnp.zeros((st.n_cells,), jnp.uint8)
         .at[idx]
         .set(jnp.broadcast_to(group[:, None], idx.shape), mode="drop")
     )
-    empty_lifter = (jnp.asarray(st.type_id) == C.LIFTING) & (state.carrying < 0)
+    empty_lifter = (jnp.asarray(st.type_id) == constants.LIFTING) & (state.carrying < 0)
     val = jnp.where(empty_lifter, 0.5, 1.0).astype(jnp.float32)
     value = (
         jnp.zeros((st.n_cells,), jnp.float32)
         .at[idx]
         .max(jnp.broadcast_to(val[:, None], idx.shape), mode="drop")
     )
-    carried = state.cube_status == C.CUBE_CARRIED
-    cidx = jnp.where(carried, D.flat(st, state.cube_pos), st.n_cells)
+    carried = state.cube_status == constants.CUBE_CARRIED
+    cidx = jnp.where(carried, dynamics.flat(st, state.cube_pos), st.n_cells)
     value = value.at[cidx].max(1.0, mode="drop")
     return code, value
 
@@ -80,10 +81,10 @@ def intention_ramps(st: EnvStatic, state: State) -> jax.Array:
     """f32[N, n] each active robot's remaining path, clip(1 - s, 0, 1) with s metres along it."""
     k = jnp.arange(st.path_slots)[None, :]
     start = jnp.take_along_axis(state.path_cost, state.path_idx[:, None], axis=1)
-    s = (state.path_cost - start) / (C.COST_STRAIGHT * st.cells_per_metre)
+    s = (state.path_cost - start) / (constants.COST_STRAIGHT * st.cells_per_metre)
     val = jnp.clip(1.0 - s, 0.0, 1.0)
     ok = state.active[:, None] & (k >= state.path_idx[:, None]) & (k <= state.path_len[:, None])
-    idx = jnp.where(ok, D.flat(st, state.path), st.n_cells)
+    idx = jnp.where(ok, dynamics.flat(st, state.path), st.n_cells)
 
     def one(i, v):
         return jnp.zeros((st.n_cells,), jnp.float32).at[i].max(v, mode="drop")
@@ -94,10 +95,10 @@ def intention_ramps(st: EnvStatic, state: State) -> jax.Array:
 def _self_distance(st: EnvStatic, params: EnvParams, state: State) -> jax.Array:
     """f32[N, n] shortest-path metres from each robot (unreachable: each row's maximum)."""
     cls = jnp.asarray(st.cls)
-    src = params.nearest[cls, state.variant, D.flat(st, state.pos)]
+    src = params.nearest[cls, state.variant, dynamics.flat(st, state.pos)]
     row = params.dist[cls, state.variant, src].astype(jnp.float32)
-    ok = row < C.UNREACHABLE
-    metres = row / (C.COST_STRAIGHT * st.cells_per_metre)
+    ok = row < constants.UNREACHABLE
+    metres = row / (constants.COST_STRAIGHT * st.cells_per_metre)
     top = jnp.max(jnp.where(ok, metres, 0.0), axis=1, keepdims=True)
     return jnp.where(ok, metres, top)
 
@@ -120,7 +121,7 @@ def local_maps(st, params, state, robot_code, robot_value, self_dist, ramps) -> 
     n, s = st.n_robots, st.map_size
     code = jnp.where(robot_code[None] > 0, robot_code[None], state.memory)
     chans = [code.astype(jnp.float32) / 8.0, jnp.broadcast_to(robot_value, (n, st.n_cells))]
-    outside = [C.OBSTACLE / 8.0, 0.0]
+    outside = [constants.OBSTACLE / 8.0, 0.0]
     if not st.rescue:
         chans.append(params.recep_field[jnp.asarray(st.cls), state.variant])
         outside.append(-1.0)
@@ -128,8 +129,8 @@ def local_maps(st, params, state, robot_code, robot_value, self_dist, ramps) -> 
     outside += [-1.0, 0.0]
     world = jnp.stack(chans, axis=1)  # [N, C, n]
     cells = (state.pos[:, None, None, :] + params.crop[state.head]).reshape(n, s * s, 2)
-    inside = D.in_room(st, cells)[:, None, :]  # [N, 1, S*S]
-    crop = jnp.take_along_axis(world, D.flat(st, cells)[:, None, :], axis=2)  # [N, C, S*S]
+    inside = dynamics.in_room(st, cells)[:, None, :]  # [N, 1, S*S]
+    crop = jnp.take_along_axis(world, dynamics.flat(st, cells)[:, None, :], axis=2)  # [N, C, S*S]
     crop = jnp.where(inside, crop, jnp.array(outside, jnp.float32)[:, None])
     # Barriers: without them XLA:CPU fuses the gather into every consumer below (the two
     # reductions and the output), running it three times (2.5x the time of the whole crop).
@@ -161,7 +162,7 @@ def global_map(st, params, state, robot_code, robot_value, self_dist, ramps) -> 
 def action_mask(st: EnvStatic) -> jax.Array:
     """bool[N, A] channel 1 is illegal for pushing robots."""
     s2 = st.map_size * st.map_size
-    chans = jnp.asarray([C.N_ACTION_CHANNELS[t] for t in st.robot_types])
+    chans = jnp.asarray([constants.N_ACTION_CHANNELS[t] for t in st.robot_types])
     return jnp.arange(2 * s2)[None, :] < (chans[:, None] * s2)
 
 

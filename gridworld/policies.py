@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from gridworld import constants as C
+from gridworld import constants
 
 PUSH_BEYOND = 0.10  # metres beyond the cube, towards the receptacle (docs/simulation.md §11)
 PUSH_BEHIND = 0.09  # metres behind the cube where a pusher lines up
@@ -139,7 +139,7 @@ def _push_tables(free: np.ndarray, obstacle: np.ndarray, deliver: np.ndarray):
     from scipy.sparse.csgraph import dijkstra
 
     h, w = free.shape
-    d8 = C.HEADING_DELTAS
+    d8 = constants.HEADING_DELTAS
     room = lambda r, c: 0 <= r < h and 0 <= c < w  # noqa: E731
     open_ = lambda r, c: room(r, c) and not obstacle[r, c]  # noqa: E731
     ok = lambda r, c: room(r, c) and bool(free[r, c])  # noqa: E731
@@ -252,7 +252,7 @@ def ground_truth(obs: Any, state: Any, env: Any) -> Truth:
         busy=~obs.decide,
         target_rc=state.target.astype(jnp.float32),
         cube_rc=state.cube_pos.astype(jnp.float32),
-        cube_free=state.cube_status == C.CUBE_FREE,
+        cube_free=state.cube_status == constants.CUBE_FREE,
         receptacle_rc=jnp.asarray(tab["centre"])[v],
         free_cell=jnp.asarray(tab["free"])[:, v],
         field=jnp.asarray(tab["field"])[:, v],
@@ -264,7 +264,7 @@ def ground_truth(obs: Any, state: Any, env: Any) -> Truth:
 
 def _heading_vec(heading: jax.Array) -> jax.Array:
     """f32[..., 2] unit (drow, dcol) of a heading index."""
-    d = jnp.asarray(C.HEADING_DELTAS, jnp.float32)[heading]
+    d = jnp.asarray(constants.HEADING_DELTAS, jnp.float32)[heading]
     return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
 
 
@@ -307,7 +307,7 @@ DIRS4 = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)], np.float32)  # final drivin
 
 def _dir8(u: jax.Array) -> jax.Array:
     """f32[..., 2]: the 8-connected unit move (drow, dcol) closest in angle to ``u``."""
-    d = jnp.asarray(C.HEADING_DELTAS, jnp.float32)
+    d = jnp.asarray(constants.HEADING_DELTAS, jnp.float32)
     score = (u[..., None, :] * _unit(d)).sum(-1)
     # A one-hot select, not ``d[argmax]``: XLA:CPU (jax 0.11.2) fails to compile the gather of
     # this constant fused into the egocentric-action arithmetic for a lone pusher.
@@ -366,7 +366,7 @@ def _push_moves(t: Truth, i: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.
     r = jnp.clip(jnp.round(t.cube_rc[:, 0]).astype(jnp.int32), 0, h - 1)
     c = jnp.clip(jnp.round(t.cube_rc[:, 1]).astype(jnp.int32), 0, w - 1)
     move = t.push_move[i, r, c]  # [M, 3]
-    d8 = jnp.asarray(C.HEADING_DELTAS, jnp.float32)
+    d8 = jnp.asarray(constants.HEADING_DELTAS, jnp.float32)
     d = d8[jnp.maximum(move[:, 0], 0)]
     side = jnp.where((move[:, 1] >= 0)[:, None], d8[jnp.maximum(move[:, 1], 0)], 0.0)
     pushable = jnp.isfinite(t.push_field[i, r, c]) & (move[:, 0] >= 0)

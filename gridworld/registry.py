@@ -5,9 +5,7 @@ from __future__ import annotations
 import math
 import re
 
-from gridworld import constants as C
-from gridworld import layouts
-from gridworld import tables as T
+from gridworld import constants, layouts, tables
 from gridworld.env import GridWorld
 
 TEAMS = {
@@ -59,9 +57,11 @@ def _check_overrides(cells_per_metre: int, overrides: dict) -> None:
 
 def _check_team(team) -> tuple[str, ...]:
     team = tuple(team)
-    bad = [t for t in team if t not in C.ROBOT_TYPES]
+    bad = [t for t in team if t not in constants.ROBOT_TYPES]
     if not team or bad:
-        raise ValueError(f"bad robot type(s) {bad or team!r}; allowed: {', '.join(C.ROBOT_TYPES)}")
+        raise ValueError(
+            f"bad robot type(s) {bad or team!r}; allowed: {', '.join(constants.ROBOT_TYPES)}"
+        )
     if "rescue" in team and set(team) != {"rescue"}:
         raise ValueError(f"rescue robots cannot be mixed with other types, got {team!r}")
     return team
@@ -80,8 +80,8 @@ def make_custom(
     team = _check_team(team)
     _check_overrides(cells_per_metre, overrides)
     rescue = team[0] == "rescue"
-    radius = max(C.RADIUS[t] for t in team)
-    variants = T.layout_variants(layout, cells_per_metre, radius, rescue=rescue)
+    radius = max(constants.RADIUS[t] for t in team)
+    variants = tables.layout_variants(layout, cells_per_metre, radius, rescue=rescue)
     n_cubes = overrides.pop("n_cubes", 10 if layout.startswith("Small") else 20)
     return GridWorld(
         variants,
@@ -129,5 +129,5 @@ def make_from_grid(
     _check_overrides(cells_per_metre, {**overrides, "n_cubes": n_cubes})
     rescue = team[0] == "rescue"
     return GridWorld(
-        [T.grid_variant(rows)], team, cells_per_metre, n_cubes, rescue=rescue, **overrides
+        [tables.grid_variant(rows)], team, cells_per_metre, n_cubes, rescue=rescue, **overrides
     )

@@ -16,8 +16,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from gridworld import constants as C
-from gridworld import layouts
+from gridworld import constants, layouts
 
 
 @dataclass(frozen=True)
@@ -56,7 +55,7 @@ def layout_variants(
                 receptacle=receptacle,
                 deliver=deliver,
                 robot_region=geo.robot_region.shrunk(radius).contains(x, y) & ~obstacle,
-                cube_region=geo.cube_region.shrunk(C.CUBE_SIZE / 2).contains(x, y)
+                cube_region=geo.cube_region.shrunk(constants.CUBE_SIZE / 2).contains(x, y)
                 & ~obstacle
                 & ~deliver,
                 receptacle_cell=rec_cell,
@@ -101,7 +100,9 @@ def all_pairs(free: np.ndarray) -> np.ndarray:
     n = h * w
     idx = np.arange(n).reshape(h, w)
     src, dst, cost = [], [], []
-    for (dr, dc), c in zip(C.HEADING_DELTAS[:4], C.HEADING_STEP_COST[:4], strict=True):
+    for (dr, dc), c in zip(
+        constants.HEADING_DELTAS[:4], constants.HEADING_STEP_COST[:4], strict=True
+    ):
         a = free[max(0, -dr) : h - max(0, dr), max(0, -dc) : w - max(0, dc)]
         b = free[max(0, dr) : h + min(0, dr), max(0, dc) : w + min(0, dc)]
         ia = idx[max(0, -dr) : h - max(0, dr), max(0, -dc) : w - max(0, dc)]
@@ -113,12 +114,12 @@ def all_pairs(free: np.ndarray) -> np.ndarray:
     graph = sparse.csr_matrix(
         (np.concatenate(cost), (np.concatenate(src), np.concatenate(dst))), shape=(n, n)
     )
-    out = np.full((n, n), C.UNREACHABLE, dtype=np.uint16)
+    out = np.full((n, n), constants.UNREACHABLE, dtype=np.uint16)
     rows = np.flatnonzero(free.ravel())
     if rows.size:
         d = csgraph.dijkstra(graph, directed=False, indices=rows)
-        d[~np.isfinite(d)] = C.UNREACHABLE
-        if d.max() > C.UNREACHABLE:
+        d[~np.isfinite(d)] = constants.UNREACHABLE
+        if d.max() > constants.UNREACHABLE:
             raise ValueError("grid too large for u16 path costs")
         out[rows] = np.rint(d).astype(np.uint16)
     return out
@@ -144,8 +145,8 @@ def receptacle_field(
         return np.zeros(n, dtype=np.float32)
     src = nearest[cell[0] * w + cell[1]]
     row = dist[src].astype(np.float64)
-    ok = row < C.UNREACHABLE
-    metres = row / (C.COST_STRAIGHT * res)
+    ok = row < constants.UNREACHABLE
+    metres = row / (constants.COST_STRAIGHT * res)
     rr, cc = np.divmod(np.arange(n), w)
     nr, nc = np.divmod(nearest, w)
     extra = np.hypot(rr - nr, cc - nc) / res
@@ -188,10 +189,10 @@ def camera_stencil(h: int, w: int, res: int) -> np.ndarray:
     out = np.zeros((8, 2 * h - 1, 2 * w - 1), dtype=bool)
     for k in range(8):
         th = k * np.pi / 4
-        fwd = dx * np.cos(th) + dy * np.sin(th) - C.CAMERA_AHEAD
+        fwd = dx * np.cos(th) + dy * np.sin(th) - constants.CAMERA_AHEAD
         lat = -dx * np.sin(th) + dy * np.cos(th)
-        half = C.VIEW_HALF_WIDTH0 + C.VIEW_HALF_WIDTH_SLOPE * fwd
-        out[k] = (fwd >= C.VIEW_NEAR) & (fwd <= C.VIEW_FAR) & (np.abs(lat) <= half)
+        half = constants.VIEW_HALF_WIDTH0 + constants.VIEW_HALF_WIDTH_SLOPE * fwd
+        out[k] = (fwd >= constants.VIEW_NEAR) & (fwd <= constants.VIEW_FAR) & (np.abs(lat) <= half)
     return out
 
 

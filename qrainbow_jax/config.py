@@ -359,7 +359,16 @@ PRESETS = tuple(_PRESETS)
 TASKS = ("robot", "smac")
 
 
-def _apply(cfg: LearnerConfig, overrides: Mapping[str, Any]) -> LearnerConfig:
+def with_values(cfg: LearnerConfig, overrides: Mapping[str, Any]) -> LearnerConfig:
+    """``cfg`` with already-typed values replaced (no parsing; see :func:`with_overrides`).
+
+    Keys are top-level field names of :class:`LearnerConfig`, nested ones as
+    ``"section.field"`` (``"mixer.kind"``) or unambiguous nested names (``"alpha"``).
+
+    Raises:
+        ValueError: a key names no field or an ambiguous nested one (the config classes'
+            own checks in ``__post_init__`` may raise as well).
+    """
     top: dict[str, Any] = {}
     sub: dict[str, dict[str, Any]] = {k: {} for k in _SUB}
     top_fields = {f.name for f in dataclasses.fields(LearnerConfig)}
@@ -402,9 +411,9 @@ def preset(name: str, task: str = "robot", **overrides: Any) -> LearnerConfig:
     _choice("preset", "task", task, TASKS)
     base = LearnerConfig()
     if task == "smac":
-        base = _apply(base, _smac_base())
-    cfg = _apply(base, _PRESETS[name])
-    return _apply(cfg, {k.replace("__", "."): v for k, v in overrides.items()})
+        base = with_values(base, _smac_base())
+    cfg = with_values(base, _PRESETS[name])
+    return with_values(cfg, {k.replace("__", "."): v for k, v in overrides.items()})
 
 
 def parse_value(text: str, current: Any) -> Any:
@@ -459,7 +468,7 @@ def with_overrides(cfg: LearnerConfig, *assignments: str) -> LearnerConfig:
         key, text = a.split("=", 1)
         key = key.strip()
         parsed[key] = parse_value(text, _current(cfg, key))
-    return _apply(cfg, parsed)
+    return with_values(cfg, parsed)
 
 
 def to_dict(cfg: LearnerConfig) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """Checkpoints, resume equality, damaged-checkpoint fallback and the non-finite-loss stop.
 
-The CLI runs in-process against :mod:`experiments.fake_trainer` (PRNG key, parameters, ring
+The CLI runs in-process against ``tests/fake_trainer.py`` (PRNG key, parameters, ring
 buffer and counters in its runner state, so a resume that lost any of them would diverge).
 """
 
@@ -14,13 +14,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import fake_trainer
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from experiments import checkpoint as ckpt
-from experiments import fake_trainer
 from experiments import train as cli
 
 # 6 chunks of 4 iterations (≥ 2·4 decisions each: 6 chunks reach 48 ≤ decisions < 60·…)
@@ -224,7 +224,8 @@ def test_real_trainer_resume_equals_uninterrupted(tmp_path):
 
 _KILL_DRIVER = """
 import json, os, signal, sys
-from experiments import checkpoint, fake_trainer, train
+import fake_trainer
+from experiments import checkpoint, train
 argv, chunk, stage = json.loads(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 def die():
     os.kill(os.getpid(), signal.SIGKILL)
@@ -249,7 +250,7 @@ def _killed_run(root: Path, chunk: int, stage: str) -> None:
     repo = Path(__file__).parents[1]
     argv = [*BASE, "--out", str(root)]
     cmd = [sys.executable, "-c", _KILL_DRIVER, json.dumps(argv), str(chunk), stage]
-    env = dict(os.environ, PYTHONPATH=str(repo))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(repo), str(repo / "tests")]))
     proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
 

@@ -1,6 +1,6 @@
 """The experiment CLI: --help, bad values (exit 2, nothing touched), overwrite rules, outputs.
 
-Runs ``experiments.train.main`` in-process against :mod:`experiments.fake_trainer` (a tiny
+Runs ``experiments.train.main`` in-process against ``tests/fake_trainer.py`` (a tiny
 trainer with the real backend API), so these tests check the host side only.
 """
 
@@ -11,9 +11,9 @@ import json
 import shutil
 from pathlib import Path
 
+import fake_trainer
 import pytest
 
-from experiments import fake_trainer
 from experiments import train as cli
 
 TINY = ["--steps", "60", "--chunk", "4", "--eval-episodes", "3", "--no-progress"]

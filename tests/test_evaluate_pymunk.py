@@ -13,10 +13,11 @@ import io
 import json
 import types
 
+import fake_trainer
 import numpy as np
 import pytest
 
-from experiments import evaluate, fake_trainer
+from experiments import evaluate
 from experiments import train as cli
 from gridworld import policies as P
 from gridworld.physics import policy_eval as pe

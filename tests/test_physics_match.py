@@ -23,7 +23,7 @@ from gridworld.physics.world import ROBOT_TYPES
 
 @pytest.fixture(scope="module")
 def lifting_small():
-    return M._Jitted(M.grid_env("SmallEmpty", ("lifting",)))
+    return M.JittedGridEnv(M.grid_env("SmallEmpty", ("lifting",)))
 
 
 def _placed(jitted, pos, head, cubes):

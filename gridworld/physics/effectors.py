@@ -95,7 +95,9 @@ def _detach(world: PhysicsWorld, robot: RobotBody) -> Cube:
     return cube
 
 
-def _fits(world: PhysicsWorld, point: np.ndarray, angle: float, avoid: tuple[int, ...]) -> bool:
+def body_fits(world: PhysicsWorld, point: np.ndarray, angle: float, avoid: tuple[int, ...]) -> bool:
+    """Whether a cube-sized probe at ``point`` (m) and ``angle`` (rad) touches no shape whose
+    collision type is in ``avoid``."""
     probe = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
     probe.position, probe.angle = tuple(point), angle
     half = CUBE_SIZE / 2
@@ -111,7 +113,7 @@ def free_spot_along(
     n = max(1, int(math.ceil(length / SEARCH_STEP)))
     for k in range(n + 1):
         point = end + (start - end) * (k / n)
-        if _fits(world, point, angle, avoid):
+        if body_fits(world, point, angle, avoid):
             return point
     return start.copy()
 

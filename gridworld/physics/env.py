@@ -189,7 +189,7 @@ class PhysicsEnv:
             angle = rng.uniform(-math.pi, math.pi)
             if self.geometry.is_delivered(x, y):
                 continue
-            if fx._fits(self.world, np.array([x, y]), angle, (OBSTACLE, CUBE)):
+            if fx.body_fits(self.world, np.array([x, y]), angle, (OBSTACLE, CUBE)):
                 self.world.add_cube(x, y, angle)
                 return
         raise RuntimeError(f"no room for a cube in {self.layout}")

@@ -24,10 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gridworld import constants as C
-from gridworld import layouts
-from gridworld import policies as P
-from gridworld import tables as T
+from gridworld import constants, layouts, policies, tables
 from gridworld.env import GridWorld, cell_to_action
 from gridworld.generator import place_state
 from gridworld.physics.effectors import ARRIVAL_TOLERANCE
@@ -97,7 +94,7 @@ CAUSES = {
 
 def standoff(robot_type: str) -> float:
     """Metres between the origin and the target at the end of a move (EE + half a cube)."""
-    return end_effector_x(robot_type) + C.CUBE_SIZE / 2
+    return end_effector_x(robot_type) + constants.CUBE_SIZE / 2
 
 
 @dataclass
@@ -201,7 +198,7 @@ class EpisodeRecord:
 def grid_env(layout: str, team: tuple[str, ...], res: int = CELLS_PER_METRE) -> GridWorld:
     """The grid world of ``layout`` and ``team`` at ``res`` cells per metre."""
     rescue = all(t == "rescue" for t in team)
-    variants = T.layout_variants(layout, res, max(C.RADIUS[t] for t in team), rescue)
+    variants = tables.layout_variants(layout, res, max(constants.RADIUS[t] for t in team), rescue)
     n_cubes = layouts.layout_geometry(layout).n_cubes
     return GridWorld(variants, tuple(team), res, n_cubes, rescue, name=layout)
 
@@ -222,7 +219,7 @@ def sync_physics(penv: PhysicsEnv, genv: GridWorld, state) -> list[bool]:
     cubes = np.array(
         [cell_centre(c, st.rows, st.cols, st.cells_per_metre) for c in np.asarray(state.cube_pos)]
     )
-    states = ["delivered" if s == C.CUBE_DONE else "free" for s in status]
+    states = ["delivered" if s == constants.CUBE_DONE else "free" for s in status]
     penv.reset_to(
         offsets,
         np.array(poses),
@@ -276,16 +273,20 @@ def _effect(carry_before: int, carry_after: int, delivered: int, robot_type: str
 
 
 # ------------------------------------------------------------------------------- macro-actions
-class _Jitted:
-    """Jitted grid step and policies of one grid env."""
+class JittedGridEnv:
+    """Jitted step, reset, observe and scripted/random policies of one grid env.
+
+    Build it once per (layout, team) and pass it to :func:`macro_sequence` or :func:`episode`
+    so that repeated calls reuse the compiled functions.
+    """
 
     def __init__(self, genv: GridWorld) -> None:
         self.genv = genv
         self.step = jax.jit(genv.step)
         self.reset = jax.jit(genv.reset)
         self.observe_new = jax.jit(genv.observe_new)
-        self.scripted = jax.jit(lambda k, o, s: P.scripted_policy(k, o, s, genv))
-        self.random = jax.jit(lambda k, o, s: P.random_policy(k, o, s, genv))
+        self.scripted = jax.jit(lambda k, o, s: policies.scripted_policy(k, o, s, genv))
+        self.random = jax.jit(lambda k, o, s: policies.random_policy(k, o, s, genv))
 
     def place(self, pos, head, cubes, variant: int = 0):
         """Jitted ``GridWorld.place``: robots on cells pos [N, 2] / head [N], cubes [k, 2]."""
@@ -293,7 +294,7 @@ class _Jitted:
         cubes = np.asarray(cubes, np.int32).reshape(-1, 2)
         cube_pos = np.zeros((m, 2), np.int32)
         cube_pos[: len(cubes)] = cubes
-        status = np.where(np.arange(m) < len(cubes), C.CUBE_FREE, C.CUBE_DONE)
+        status = np.where(np.arange(m) < len(cubes), constants.CUBE_FREE, constants.CUBE_DONE)
         state = place_state(genv.static, variant, pos, head, cube_pos, status)
         return self.observe_new(genv.default_params, state)
 
@@ -318,14 +319,14 @@ def _grid_effect(genv: GridWorld, before, after) -> str:
 
 
 def macro_sequence(
-    layout: str, robot_type: str, seed: int, n_actions: int, jitted: _Jitted | None = None
+    layout: str, robot_type: str, seed: int, n_actions: int, jitted: JittedGridEnv | None = None
 ) -> list[MacroRecord]:
     """Replay up to ``n_actions`` macro-actions of one robot (fixed scripted/random mix).
 
     The sequence stops before an action that ends the grid episode (the grid auto-resets and
     its end state is gone).
     """
-    jitted = jitted or _Jitted(grid_env(layout, (robot_type,)))
+    jitted = jitted or JittedGridEnv(grid_env(layout, (robot_type,)))
     params = jitted.genv.default_params
     penv = PhysicsEnv(layout, (robot_type,))
     rng = np.random.default_rng(seed)
@@ -346,7 +347,7 @@ def macro_sequence(
 
 
 def fixed_sequence(
-    jitted: _Jitted, state, steps: list[tuple[tuple[int, int], int]], seed: int = 0
+    jitted: JittedGridEnv, state, steps: list[tuple[tuple[int, int], int]], seed: int = 0
 ) -> list[MacroRecord]:
     """Replay hand-written macro-actions of robot 0: each (target cell (row, col), channel)
     is turned into the flat action for the robot's pose at that time."""
@@ -374,7 +375,7 @@ def penv_layout(genv: GridWorld) -> str:
     return genv.name
 
 
-def _replay(jitted: _Jitted, penv: PhysicsEnv, before, after, info, action: int) -> tuple:
+def _replay(jitted: JittedGridEnv, penv: PhysicsEnv, before, after, info, action: int) -> tuple:
     """Run one grid macro-action (before -> after) in physics from the same start."""
     genv = jitted.genv
     st = genv.static
@@ -382,7 +383,7 @@ def _replay(jitted: _Jitted, penv: PhysicsEnv, before, after, info, action: int)
     overlap = sync_physics(penv, genv, before)[0]
     start = penv.observe().robot_pose[0, :2]
     target, channel = decode(genv, pos, head, action)
-    channel = min(channel, C.N_ACTION_CHANNELS[penv.team[0]] - 1)
+    channel = min(channel, constants.N_ACTION_CHANNELS[penv.team[0]] - 1)
     draw = tuple(float(v) for v in np.asarray(after.throw_draw[0]))
     carry0, deliv0 = int(penv.observe().carrying[0]), penv.cubes_delivered
     _, _, _, _, pinfo = penv.step_targets({0: (target, channel)}, throw_draws={0: draw})
@@ -390,7 +391,7 @@ def _replay(jitted: _Jitted, penv: PhysicsEnv, before, after, info, action: int)
     g_end = cell_centre(np.asarray(after.pos[0]), st.rows, st.cols, st.cells_per_metre)
     g_sim = float(info["macro_sim_steps"][0])
     p_sim = int(pinfo["action_sim_steps"][0])
-    capped = g_sim >= C.MACRO_STEP_CAP
+    capped = g_sim >= constants.MACRO_STEP_CAP
     return (
         int(channel),
         tuple(float(v) for v in g_end),
@@ -415,7 +416,7 @@ def _end(terminated: bool, truncated: bool) -> str:
     return "terminated" if terminated else ("truncated" if truncated else "capped")
 
 
-def _grid_episode(jitted: _Jitted, key, obs, state, max_decisions: int, queues=None) -> dict:
+def _grid_episode(jitted: JittedGridEnv, key, obs, state, max_decisions: int, queues=None) -> dict:
     """Run the scripted heuristic in the grid; ``queues[i]`` collects robot i's macro-actions
     as (world target, channel, throw draw) for an open-loop replay."""
     genv, params = jitted.genv, jitted.genv.default_params
@@ -441,7 +442,7 @@ def _record_actions(genv: GridWorld, before, after, action: np.ndarray, queues) 
     draws = np.asarray(after.throw_draw)
     for i in np.flatnonzero(np.asarray(before.decide)):
         target, channel = decode(genv, pos[i], int(head[i]), int(action[i]))
-        channel = min(channel, C.N_ACTION_CHANNELS[genv.robot_types[i]] - 1)
+        channel = min(channel, constants.N_ACTION_CHANNELS[genv.robot_types[i]] - 1)
         queues[i].append((target, channel, tuple(float(v) for v in draws[i])))
 
 
@@ -470,7 +471,7 @@ def _replay_episode(penv: PhysicsEnv, queues) -> dict:
     }
 
 
-def _physics_episode(jitted: _Jitted, penv: PhysicsEnv, key, rng, max_decisions: int) -> dict:
+def _physics_episode(jitted: JittedGridEnv, penv: PhysicsEnv, key, rng, max_decisions: int) -> dict:
     view = GridView(jitted.genv, penv)
     while True:
         key, k_pol, _ = jax.random.split(key, 3)
@@ -492,7 +493,7 @@ def episode(
     team: tuple[str, ...],
     seed: int,
     max_decisions: int,
-    jitted: _Jitted | None = None,
+    jitted: JittedGridEnv | None = None,
     grid_clock: bool = True,
     replay: bool = True,
 ) -> EpisodeRecord:
@@ -507,7 +508,7 @@ def episode(
     end after ~2 sim steps, as in the reference (see the report: the scripted heuristic issues
     such no-ops, which then inflate decisions and trigger the inactivity cutoff early).
     """
-    jitted = jitted or _Jitted(grid_env(layout, team))
+    jitted = jitted or JittedGridEnv(grid_env(layout, team))
     key, k0 = jax.random.split(jax.random.key(seed))
     obs, state = jitted.reset(k0, jitted.genv.default_params)
     queues = [[] for _ in team]
@@ -518,7 +519,9 @@ def episode(
         phys = _replay_episode(penv, queues)
     else:
         min_steps = (
-            C.SIM_STEPS_PER_METRE / jitted.genv.static.cells_per_metre if grid_clock else 0.0
+            constants.SIM_STEPS_PER_METRE / jitted.genv.static.cells_per_metre
+            if grid_clock
+            else 0.0
         )
         penv = PhysicsEnv(layout, tuple(team), min_action_sim_steps=min_steps)
         sync_physics(penv, jitted.genv, state)

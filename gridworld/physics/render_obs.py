@@ -22,9 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gridworld import constants as C
-from gridworld import layouts
-from gridworld import observations as O
+from gridworld import constants, layouts, observations
 from gridworld.generator import place_state
 from gridworld.physics.effectors import ARRIVAL_TOLERANCE
 from gridworld.physics.env import PhysicsEnv
@@ -55,8 +53,8 @@ def _line_cells(a: tuple[int, int], b: tuple[int, int]) -> list[tuple[int, int]]
 
 
 def _observe_grid(st, params, state: State) -> tuple[Observation, State]:
-    state = O.update_memory(st, params, state)
-    return O.observe(st, params, state), state
+    state = observations.update_memory(st, params, state)
+    return observations.observe(st, params, state), state
 
 
 class GridView:
@@ -93,15 +91,15 @@ class GridView:
     def _cubes(self, pos: np.ndarray, head: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs, geo = self.penv.observe(), self.penv.geometry
         cells = np.array([cell_of(c, geo, self.res) for c in obs.cube_pos], np.int32)
-        status = np.full(len(cells), C.CUBE_DONE, np.int32)
+        status = np.full(len(cells), constants.CUBE_DONE, np.int32)
         for k, s in enumerate(obs.cube_state):
             if s == "free":
-                status[k] = C.CUBE_FREE
+                status[k] = constants.CUBE_FREE
         for i, cube in enumerate(obs.carrying):
             if cube >= 0:  # the grid keeps a carried cube on the cell ahead of its lifter
                 k = int(self.st.carry_k[i, head[i]])
-                cells[cube] = pos[i] + k * C.HEADING_DELTAS[head[i]]
-                status[cube] = C.CUBE_CARRIED
+                cells[cube] = pos[i] + k * constants.HEADING_DELTAS[head[i]]
+                status[cube] = constants.CUBE_CARRIED
         return cells.reshape(-1, 2), status
 
     def _paths(self, pos: np.ndarray) -> dict[str, np.ndarray]:
@@ -132,7 +130,8 @@ class GridView:
             path[i, : len(cells)] = cells
             path[i, len(cells) :] = cells[-1]
             steps = np.abs(np.diff(np.array(cells), axis=0)).sum(axis=1) if len(cells) > 1 else []
-            c = np.cumsum([0] + [C.COST_DIAGONAL if s == 2 else C.COST_STRAIGHT for s in steps])
+            diag, straight = constants.COST_DIAGONAL, constants.COST_STRAIGHT
+            c = np.cumsum([0] + [diag if s == 2 else straight for s in steps])
             cost[i, : len(c)], cost[i, len(c) :] = c, c[-1]
             length[i] = len(cells) - 1
             if ctrl.state == "idle":
@@ -199,7 +198,7 @@ class GridView:
         out = {}
         for i in np.flatnonzero(self.penv.decide):
             a = int(np.clip(actions[i], 0, 2 * s * s - 1))
-            channel = min(a // (s * s), C.N_ACTION_CHANNELS[st.robot_types[i]] - 1)
+            channel = min(a // (s * s), constants.N_ACTION_CHANNELS[st.robot_types[i]] - 1)
             row, col = divmod(a % (s * s), s)
             cell = pos[i] + self.crop[head[i], row, col]
             cell = np.clip(cell, 0, [st.rows - 1, st.cols - 1])

@@ -1,4 +1,4 @@
-"""A tiny stand-in trainer with the backend API of :mod:`experiments.backend` (tests only).
+"""A test double: a tiny trainer with the backend API of :mod:`experiments.backend`.
 
 Per member (one seed, one hyperparameter setting) it keeps a PRNG key, a parameter vector, a
 ring "replay buffer" and counters, and each iteration draws a noisy regression batch, takes one

@@ -565,24 +565,70 @@ def test_gridworld_smoke(busy_obs):
         assert keep.any() and (nxt[keep] == act[keep]).all()
 
 
+TASK_DECISIONS = 24_000  # make train's budget
+
+
+def _task_failures(cubes, time_cost, cubes0, rand_cubes: float, rand_time: float) -> list[str]:
+    """What a trained team's per-seed means (cubes, time cost; cubes0 of the untrained network)
+    fail of :func:`test_make_train_configuration_learns_the_task`'s criteria."""
+    out = []
+    if not (cubes >= 2 * cubes0).all():
+        out.append(f"cubes {cubes} not twice the untrained network's {cubes0}")
+    if not (cubes / time_cost >= 2 * rand_cubes / rand_time).all():
+        out.append(f"rate {cubes / time_cost} not twice random play's {rand_cubes / rand_time}")
+    if not (cubes >= 0.8 * rand_cubes).all():
+        out.append(f"cubes {cubes} below 80% of random play's {rand_cubes}")
+    return out
+
+
 @pytest.mark.slow
-def test_training_beats_random_on_collisions():
-    """The make-train configuration, briefly (20k decisions): the learned policy collides far
-    less than the random policy. It does not yet deliver more cubes than random in this budget
-    (README "Training"), so cubes are not asserted."""
+@pytest.mark.timeout(3600)
+def test_make_train_configuration_learns_the_task():
+    """``make train``'s run (Qrainbow on 4R-SmallEmpty, 24k decisions), two seeds in one
+    program, 20 greedy episodes each. Every seed (a) rescues at least twice the robots its
+    untrained network rescues, (b) rescues them at least twice as fast as random play (robots
+    per simulated second) and (c) rescues at least 80% of random play's count.
+
+    Random play's count alone is not the task: its episodes run until the inactivity rule (about
+    250 s here) and rescue 9 of 10; a team that stands still or stalls early fails (a) or (c), a
+    slow one fails (b). The stricter "more robots than random play" holds at this budget for one
+    seed of two (measured here: 9.8 and 8.3 robots in 97 and 80 s; untrained 2.6 and 1.6;
+    random play 9.0 in 249 s), so it is not asserted (docs/results.md, What make train gives).
+    """
     gridworld = pytest.importorskip("gridworld")
     from gridworld.evaluate import evaluate as evaluate_policy
     from gridworld.policies import random_policy
 
-    env = gridworld.make("4L-SmallEmpty")
-    cfg = dataclasses.replace(T.make_train_config(), total_decisions=20_000)
+    env = gridworld.make("4R-SmallEmpty")
+    cfg = T.make_train_config(total_decisions=TASK_DECISIONS)
     team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
     tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
-    keys, hps = T.make_runs(jax.random.key(0), [tr.default_hparams()], 1)
+    keys, hps = T.make_runs(jax.random.key(0), [tr.default_hparams()], 2)
+    eval_keys = jax.random.split(jax.random.key(1), 2)
     runner = tr.jit_init(keys, hps)
-    while not bool(tr.done(runner)[0]):
+    untrained = tr.jit_evaluate(runner, eval_keys)
+    for _ in range(10_000):  # a cap, so a trainer that never finishes fails instead of hanging
+        if bool(tr.done(runner).all()):
+            break
         runner, _ = tr.jit_run_chunk(runner)
-    learned = tr.jit_evaluate(runner, jax.random.split(jax.random.key(1), 1))
+    assert bool(tr.done(runner).all())
+    learned = tr.jit_evaluate(runner, eval_keys)
     rand = evaluate_policy(env, random_policy, jax.random.key(1), n_episodes=20)
-    collisions = float(np.mean(learned.robot_collisions))
-    assert collisions < 0.5 * float(np.mean(rand.robot_collisions)), (collisions, rand.summary())
+    cubes = np.asarray(learned.cubes_delivered).mean(axis=-1)
+    time_cost = np.asarray(learned.time_cost).mean(axis=-1)
+    cubes0 = np.asarray(untrained.cubes_delivered).mean(axis=-1)
+    rand_cubes, rand_time = float(np.mean(rand.cubes_delivered)), float(np.mean(rand.time_cost_s))
+    print(f"trained {cubes} in {time_cost} s; untrained {cubes0}; random {rand_cubes} {rand_time}")
+    assert not _task_failures(cubes, time_cost, cubes0, rand_cubes, rand_time)
+
+
+def test_the_task_criteria_reject_teams_that_do_not_do_the_task():
+    """The learning test's criteria on hand-made figures (random play: 9 robots in 250 s)."""
+    ok = _task_failures(np.array([9.8, 8.3]), np.array([97.0, 80.0]), np.array([2.6, 1.6]), 9, 250)
+    assert ok == []
+    standing_still = (np.array([0.0]), np.array([30.0]), np.array([0.0]), 9.0, 250.0)
+    stalling = (np.array([4.0]), np.array([20.0]), np.array([1.5]), 9.0, 250.0)
+    slow = (np.array([9.5]), np.array([200.0]), np.array([2.6]), 9.0, 250.0)
+    untrained_level = (np.array([3.0]), np.array([40.0]), np.array([2.6]), 9.0, 250.0)
+    for case in (standing_still, stalling, slow, untrained_level):
+        assert _task_failures(*case), case

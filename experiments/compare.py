@@ -309,9 +309,11 @@ def plot(
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(5 * len(CURVE_METRICS), 3.6))
     for ax, (m, label) in zip(axes, CURVE_METRICS.items(), strict=True):
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         for algo, c in curves.items():
             if c is None:  # a result kept from before curves were recorded
                 continue
@@ -323,7 +325,9 @@ def plot(
         ax.set_ylabel(f"{label} per training episode")
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.suptitle(f"{result['scenario']}: mean over seeds, 95% bootstrap band")
+    missing = [a for a, c in curves.items() if c is None]
+    note = f" (no stored curves: {', '.join(missing)})" if missing else ""
+    fig.suptitle(f"{result['scenario']}: mean over seeds, 95% bootstrap band{note}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -26,9 +26,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
 	@touch $(STAMP)
 
-# Two workers (one per core), whole files per worker so module fixtures compile once.
+# Two workers (one per core), whole files per worker so module fixtures compile once, in
+# collection order (tests/conftest.py puts the long modules first) rather than xdist's
+# most-tests-first order, so no long file starts last.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

@@ -23,3 +23,21 @@ _CACHE.mkdir(parents=True, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the modules marked ``compile_heavy`` first (each module's order kept).
+
+    ``make test`` hands whole files to two workers in collection order; a long file that starts
+    last leaves the other worker idle at the end, so the long ones go first and the short ones
+    fill in behind them.
+    """
+    heavy = [i for i in items if i.module is not None and _is_heavy(i.module)]
+    chosen = set(heavy)
+    items[:] = heavy + [i for i in items if i not in chosen]
+
+
+def _is_heavy(module) -> bool:
+    marks = getattr(module, "pytestmark", [])
+    marks = marks if isinstance(marks, list) else [marks]
+    return any(m.name == "compile_heavy" for m in marks)

@@ -10,6 +10,8 @@ import pytest
 
 from experiments import compare
 
+pytestmark = pytest.mark.compile_heavy
+
 
 def test_bootstrap_ci_brackets_the_mean_and_collapses_on_equal_values():
     assert compare.bootstrap_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)

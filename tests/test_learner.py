@@ -29,6 +29,8 @@ from qrainbow_jax.networks import MLPAgent, QMapNet
 from qrainbow_jax.team import TeamNetworks
 from qrainbow_jax.types import MacTransition
 
+pytestmark = pytest.mark.compile_heavy
+
 # ------------------------------------------------------------------ helpers
 
 

@@ -16,6 +16,8 @@ from qrainbow_jax import sequence
 from qrainbow_jax.config import preset
 from qrainbow_jax.smax import SmaxEnv, make_env
 
+pytestmark = pytest.mark.compile_heavy
+
 # ------------------------------------------------------------------------------ the adapter
 
 

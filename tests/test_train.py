@@ -21,6 +21,8 @@ from qrainbow_jax import evaluation, rollout
 from qrainbow_jax import train as T
 from qrainbow_jax.config import NetworkConfig, preset
 
+pytestmark = pytest.mark.compile_heavy
+
 # ------------------------------------------------------------------ a contract-meeting toy env
 
 S, N, T_MAX = 4, 2, 6

@@ -45,6 +45,7 @@ from scipy import stats as sps
 
 from experiments import compare
 from experiments import run_dir as rdir
+from experiments import settings as st
 
 EXIT_BAD_OPTIONS = 2
 BASE_PRESET = "qrainbow"
@@ -305,15 +306,17 @@ def _validate(args: argparse.Namespace) -> tuple[list[str], Path]:
             f"--task: {e} (ablations run on grid-world scenarios; SMAX maps are not supported "
             "by this command yet)"
         ) from None
-    for flag, value, lo in (
-        ("--seeds", args.seeds, 2),
-        ("--seed", args.seed, 0),
-        ("--steps", args.steps, 1),
-        ("--eval-episodes", args.eval_episodes, 1),
-        ("--chunk", args.chunk if args.chunk is not None else 1, 1),
-    ):
-        if value < lo:
-            raise AblateError(f"{flag}={value} must be an integer >= {lo}")
+    problem = st.below_minimum(
+        (
+            ("--seeds", args.seeds, 2),
+            ("--seed", args.seed, 0),
+            ("--steps", args.steps, 1),
+            ("--eval-episodes", args.eval_episodes, 1),
+            ("--chunk", args.chunk if args.chunk is not None else 1, 1),
+        )
+    )
+    if problem:
+        raise AblateError(problem)
     names = _parse_variants(args.variants)
     runs = args.runs or Path("runs") / f"ablate_{args.task}_{args.steps}"
     args.out = args.out or Path("benchmarks/results") / f"ablation_{args.task}"

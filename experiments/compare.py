@@ -37,6 +37,7 @@ import numpy as np
 
 from experiments import paper, stats
 from experiments import run_dir as rdir
+from experiments import settings as st
 
 EXIT_BAD_OPTIONS = 2
 # canonical name here -> name in final_eval.json
@@ -335,7 +336,6 @@ def plot(
 
 def expected_config(args: argparse.Namespace, algo: str, sets: Sequence[str]) -> dict[str, Any]:
     """The ``CONFIG_KEYS`` sections a new run of ``algo`` with ``sets`` would record today."""
-    from experiments import settings as st
     from experiments import train
 
     ns = train.build_parser().parse_args(train_argv(args, algo, sets, Path("unused")))
@@ -438,15 +438,17 @@ def _validate(args: argparse.Namespace) -> tuple[list[str], dict[str, list[str]]
         parse_scenario(args.scenario)
     except ValueError as e:
         raise CompareError(f"--scenario: {e}") from None
-    for flag, value, lo in (
-        ("--seeds", args.seeds, 1),
-        ("--seed", args.seed, 0),
-        ("--steps", args.steps, 1),
-        ("--eval-episodes", args.eval_episodes, 1),
-        ("--chunk", args.chunk if args.chunk is not None else 1, 1),
-    ):
-        if value < lo:
-            raise CompareError(f"{flag}={value} must be an integer >= {lo}")
+    problem = st.below_minimum(
+        (
+            ("--seeds", args.seeds, 1),
+            ("--seed", args.seed, 0),
+            ("--steps", args.steps, 1),
+            ("--eval-episodes", args.eval_episodes, 1),
+            ("--chunk", args.chunk if args.chunk is not None else 1, 1),
+        )
+    )
+    if problem:
+        raise CompareError(problem)
     algos = _parse_algos(args.algos)
     sets = _parse_sets(args.set, algos)
     runs = args.runs or Path("runs") / f"compare_{args.scenario}_{args.steps}"

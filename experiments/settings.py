@@ -22,7 +22,7 @@ import dataclasses
 import itertools
 import json
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +84,15 @@ def parse_scalar(text: str, current: Any, key: str) -> Any:
     except ValueError as e:
         kind = type(current).__name__
         raise ConfigError(f"malformed value {key}={text!r}: {e} (the field is a {kind})") from None
+
+
+def below_minimum(checks: Iterable[tuple[str, int, int]]) -> str | None:
+    """The error message of the first ``(flag, value, minimum)`` whose value is below its
+    minimum, or None when every value is allowed."""
+    for flag, value, lo in checks:
+        if value < lo:
+            return f"{flag}={value} must be an integer >= {lo}"
+    return None
 
 
 def _int_option(name: str, value: Any) -> int:

@@ -37,6 +37,7 @@ Qatten (exact math, docs/algorithm.md §3.2; ``nonlinear=False`` is the only mod
     state maps, where the agents then barely enter Q_tot and c(s) fits the TD targets instead.
 QMIX (PyMARL2 nmix): w1 = |MLP_64(e) → N·32|, b1 = Dense_32(e), hidden = ELU(qᵀ w1 + b1),
     w2 = |MLP_64(e) → 32|, b2 = MLP_32(e) → 1, Q_tot = hidden·w2 + b2. Quantiles are rejected.
+    Hypernetwork kernels start uniform in ±1/√fan_in (``QMIX_KERNEL_INIT``).
 """
 
 import math
@@ -58,15 +59,26 @@ def mix_linear(weights: jax.Array, bias: jax.Array, qs: jax.Array) -> jax.Array:
     return bias + jnp.einsum("bn,bn->b", weights, qs)
 
 
-def _mlp(x: jax.Array, hidden: int, out: int, name: str, out_bias: float = 0.0) -> jax.Array:
+def _mlp(
+    x: jax.Array,
+    hidden: int,
+    out: int,
+    name: str,
+    out_bias: float = 0.0,
+    kernel_init: nn.initializers.Initializer = nn.linear.default_kernel_init,
+) -> jax.Array:
     """Dense(hidden) → ReLU → Dense(out), the last bias initialised to ``out_bias`` (called
     inside a compact method)."""
-    h = nn.relu(nn.Dense(hidden, name=f"{name}_0")(x))
+    h = nn.relu(nn.Dense(hidden, kernel_init=kernel_init, name=f"{name}_0")(x))
     init = nn.initializers.constant(out_bias)
-    return nn.Dense(out, bias_init=init, name=f"{name}_1")(h)
+    return nn.Dense(out, kernel_init=kernel_init, bias_init=init, name=f"{name}_1")(h)
 
 
 _HEAD_INIT = nn.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,))
+# QMIX's hypernetwork kernels: U(±1/√fan_in), PyTorch's nn.Linear default that PyMARL2's QMIX
+# trains with; a third of lecun_normal's variance per layer, so about a ninth of the gain
+# Σ_i ∂Q_tot/∂q_i through the two two-layer hypernetworks (docs/architecture.md §4)
+QMIX_KERNEL_INIT = nn.initializers.variance_scaling(1 / 3, "fan_in", "uniform")
 
 
 class Mixer(nn.Module):
@@ -117,12 +129,12 @@ class Mixer(nn.Module):
                 "qmix is nonlinear in Q_i and cannot mix quantiles; use distributional='qr' with"
                 " mixer 'vdn' or 'qatten'"
             )
-        n, m = self.n_agents, self.embed_dim
-        w1 = jnp.abs(_mlp(e, self.hypernet_dim, n * m, "hyper_w1")).reshape(-1, n, m)
-        b1 = nn.Dense(m, name="hyper_b1")(e)
-        hidden = nn.elu(jnp.einsum("bn,bnm->bm", qs, w1) + b1)
-        w2 = jnp.abs(_mlp(e, self.hypernet_dim, m, "hyper_w2"))
-        b2 = _mlp(e, self.bias_dim, 1, "hyper_b2")[:, 0]
+        n, m, init = self.n_agents, self.embed_dim, QMIX_KERNEL_INIT
+        w1 = jnp.abs(_mlp(e, self.hypernet_dim, n * m, "hyper_w1", kernel_init=init))
+        b1 = nn.Dense(m, kernel_init=init, name="hyper_b1")(e)
+        hidden = nn.elu(jnp.einsum("bn,bnm->bm", qs, w1.reshape(-1, n, m)) + b1)
+        w2 = jnp.abs(_mlp(e, self.hypernet_dim, m, "hyper_w2", kernel_init=init))
+        b2 = _mlp(e, self.bias_dim, 1, "hyper_b2", kernel_init=init)[:, 0]
         return jnp.sum(hidden * w2, axis=-1) + b2
 
     def _qatten_weights(self, e, feats, alive):

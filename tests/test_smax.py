@@ -663,10 +663,11 @@ def test_qmix_td_loss_stays_within_ten_times_vdns_on_a_short_3m_run(env3m):
 
 
 def test_qmix_starts_near_vdns_scale_on_random_play_states():
-    """At initialisation Σ_i ∂Q_tot/∂q_i is 1-3 per agent (VDN: exactly 1) on the states of
-    random 3m episodes, and the state bias stays below the episode return's bound of 2."""
+    """With PyMARL2's initialisation of the hypernetworks, Σ_i ∂Q_tot/∂q_i at initialisation is
+    0.1-0.5 per agent on the states of random 3m episodes (flax's LeCun default: about 1.9;
+    VDN: exactly 1), and the state bias stays far below the episode return's bound of 2."""
     from benchmarks.mixer_scale import qmix_gain_at_init
 
     f = qmix_gain_at_init("3m", inits=3)
-    assert 1.0 < f["gain_mean"] / f["n_agents"] < 3.0, f
-    assert f["bias_abs_mean"] < 1.0, f
+    assert 0.1 < f["gain_mean"] / f["n_agents"] < 0.5, f
+    assert f["bias_abs_mean"] < 0.5, f

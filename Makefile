@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # package extras installed into .venv; `make venv EXTRAS=dev,smax,gpu` adds jax's CUDA 12 wheels
-EXTRAS ?= dev,smax
+EXTRAS ?= dev,smax,sweep
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 
 # A python3.12 that runs (a pyenv shim may exist without the version being active), else python3.

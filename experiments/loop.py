@@ -6,7 +6,12 @@ others still need, and writes no rows for them), writing rows to ``metrics/*.jso
 TensorBoard after each chunk, evaluating every ``eval_every`` chunks, and checkpointing every
 ``checkpoint_every`` chunks (and at the end) with the host counters and the metrics files'
 byte offsets, so that a resume truncates the logs back to the checkpoint and continues exactly.
-A chunk whose loss went NaN/inf is neither logged nor saved: the run stops with exit code 3.
+A chunk whose loss went NaN/inf is neither logged nor saved: the run stops with exit code 3
+(``nonfinite="stop"``, the CLI's rule); with ``nonfinite="halt"`` (a sweep's rule) only the
+members that diverged are halted and the others go on. ``on_eval(chunk, summary, totals)`` may
+return a bool [K, S] mask of members to halt after an evaluation (a sweep's pruning). A halted
+member stands still in every later chunk and writes no more rows; the halted mask is part of
+the checkpoint.
 """
 
 from __future__ import annotations
@@ -31,9 +36,24 @@ PLAIN_PROGRESS_EVERY_S = 30.0  # without a terminal: one progress line at most t
 class TrainLoop:
     """The host side of a run: chunks, logs, evaluations, checkpoints, progress."""
 
-    def __init__(self, resolved, rd: rdir.RunDir, program, progress: bool, on_chunk=None):
+    def __init__(
+        self,
+        resolved,
+        rd: rdir.RunDir,
+        program,
+        progress: bool,
+        on_chunk=None,
+        on_eval=None,
+        nonfinite: str = "stop",
+    ):
+        if nonfinite not in ("stop", "halt"):
+            raise ValueError(f"nonfinite {nonfinite!r} not in ('stop', 'halt')")
         self.cfg, self.rd, self.program = resolved, rd, program
-        self.progress, self.on_chunk = progress, on_chunk
+        self.progress, self.on_chunk, self.on_eval = progress, on_chunk, on_eval
+        self.nonfinite = nonfinite
+        shape = (program.n_settings, program.n_seeds)
+        self.halted = np.zeros(shape, bool)
+        self.diverged: list[tuple[int, int, int]] = []  # (k, s, chunk) halted for NaN/inf
         self.names = rdir.member_names(program.n_settings, program.seeds)
         self.labels = [st.setting_label(s) for s in resolved["settings"]] or ["default"]
         self.rels = [f"metrics/{n}.jsonl" for row in self.names for n in row]
@@ -66,6 +86,8 @@ class TrainLoop:
             "offsets": {},
             "train_wall_s": 0.0,
             "last_eval": "",
+            "halted": np.zeros(shape, bool).tolist(),
+            "diverged": [],
         }
 
     def _start(self, resume: bool) -> tuple[Any, dict[str, Any]]:
@@ -93,10 +115,29 @@ class TrainLoop:
         self.tb = lu.TensorBoard(self.rd.tb, purge)
         return (runner if runner is not None else self.program.init()), host
 
+    def running(self, totals) -> np.ndarray:
+        """bool [K, S]: the members with budget left that are not halted."""
+        return (totals["decisions"] < int(self.cfg["steps"])) & ~self.halted
+
+    def least(self, totals) -> int:
+        """The fewest decisions of the members that are not halted (progress, titles)."""
+        dec = totals["decisions"][~self.halted]
+        return int(dec.min()) if dec.size else int(totals["decisions"].min())
+
+    def halt(self, runner, stop: np.ndarray):
+        """Halt the members where ``stop`` (bool [K, S]); returns the new runner."""
+        stop = np.asarray(stop, bool) & ~self.halted
+        if not stop.any():
+            return runner
+        self.halted |= stop
+        return self.program.halt(runner, stop)
+
     def run(self, resume: bool) -> int:
         cfg, prog = self.cfg, self.program
         runner, host = self._start(resume)
         totals = {k: np.asarray(host[k], np.int64) for k in ("decisions", "episodes", "iterations")}
+        self.halted = np.asarray(host.get("halted", self.halted), bool)
+        self.diverged = [tuple(x) for x in host.get("diverged", [])]
         chunk, self.last_eval = int(host["chunk"]), host.get("last_eval", "")
         train_wall = float(host["train_wall_s"])
         self.status("compiling", chunk=chunk)
@@ -106,44 +147,63 @@ class TrainLoop:
             f"compiled in {time.perf_counter() - t0:.1f} s; {prog.n_settings} setting(s) × "
             f"{prog.n_seeds} seed(s); run directory {self.rd.root}"
         )
-        self._open_bar(int(totals["decisions"].min()))
-        steps = int(cfg["steps"])
-        while totals["decisions"].min() < steps:
+        self._open_bar(self.least(totals))
+        while self.running(totals).any():
             t0 = time.perf_counter()
             runner, metrics = prog.run_chunk(runner, cfg["chunk"])
             wall = time.perf_counter() - t0
             from experiments.program import nonfinite_members
 
-            bad = nonfinite_members(metrics)
-            if bad:
+            # Runs that had their budget, or were halted, stood still through the chunk (the
+            # trainer's rule): they get no rows, so every run's logs are what it would write
+            # alone.
+            active = self.running(totals)
+            bad = [b for b in nonfinite_members(metrics) if active[b[0], b[1]]]
+            if bad and self.nonfinite == "stop":
                 return self._fail_nonfinite(bad, chunk + 1)
             chunk += 1
+            if bad:
+                stop = np.zeros_like(active)
+                for k, s, it in bad:
+                    stop[k, s] = True
+                    self.diverged.append((k, s, chunk))
+                    self.say(f"{self._who(k, s)} diverged at iteration {it + 1} of chunk {chunk}")
+                runner = self.halt(runner, stop)
+                active &= ~stop
             train_wall += wall
-            before = int(totals["decisions"].min())
-            # Runs that had their budget stood still through the chunk (the trainer's rule):
-            # they get no rows, so every run's logs are what it would write alone.
-            active = totals["decisions"] < steps
+            before = self.least(totals)
             rows = lu.summarise_chunk(metrics, totals, chunk, wall, active)
             self._write_rows(rows, active)
             self.log.flush()  # rows past the last checkpoint are cut back on resume
             if cfg["eval_every"] and chunk % cfg["eval_every"] == 0:
-                self._evaluate(runner, chunk, totals, active=active)
+                summary = self._evaluate(runner, chunk, totals, active=active)
+                if self.on_eval is not None:
+                    stop = self.on_eval(chunk, summary, totals)
+                    if stop is not None:
+                        runner = self.halt(runner, np.asarray(stop, bool) & active)
             self._hook(chunk, "logged")
-            done = totals["decisions"].min() >= steps
+            done = not self.running(totals).any()
             if chunk % cfg["checkpoint_every"] == 0 or done:
                 host = {
                     "chunk": chunk,
                     "offsets": self.log.offsets(self.rels),
                     "train_wall_s": train_wall,
                     "last_eval": self.last_eval,
+                    "halted": self.halted.tolist(),
+                    "diverged": [list(x) for x in self.diverged],
                     **{k: v.tolist() for k, v in totals.items()},
                 }
                 self.last_ckpt = ckpt.save(self.rd.checkpoints, chunk, runner, host)
                 ckpt.prune(self.rd.checkpoints, cfg["keep_checkpoints"])
                 self._hook(chunk, "saved")
-            self._advance(int(totals["decisions"].min()) - before, rows)
-            self.status("running", chunk=chunk, decisions_min=int(totals["decisions"].min()))
+            self._advance(self.least(totals) - before, rows)
+            self.status("running", chunk=chunk, decisions_min=self.least(totals))
         return self._finish(runner, chunk, totals, train_wall)
+
+    def _who(self, k: int, s: int) -> str:
+        settings = self.cfg["settings"]
+        label = st.setting_label(settings[k]) if settings else "default"
+        return f"setting {k} ({label}) seed {self.program.seeds[s]}"
 
     def _hook(self, chunk: int, stage: str) -> None:
         if self.on_chunk is not None:
@@ -221,19 +281,14 @@ class TrainLoop:
         if self.bar is not None:
             self.bar.set_postfix_str(self.last_eval)
         elif self.progress and not final:
-            dec = int(totals["decisions"].min())
+            dec = self.least(totals)
             self.say(
                 f"chunk {chunk}: {dec}/{self.cfg['steps']} decisions per seed, {self.last_eval}"
             )
         return summary
 
     def _fail_nonfinite(self, bad, chunk: int) -> int:
-        settings = self.cfg["settings"]
-        who = "; ".join(
-            f"setting {k} ({st.setting_label(settings[k]) if settings else 'default'}) seed "
-            f"{self.program.seeds[s]} at iteration {it + 1} of the chunk"
-            for k, s, it in bad
-        )
+        who = "; ".join(f"{self._who(k, s)} at iteration {it + 1} of the chunk" for k, s, it in bad)
         good = self.last_ckpt or "none (no checkpoint was saved yet)"
         msg = (
             f"non-finite loss (NaN or inf) in chunk {chunk}: {who}. The run is stopped and "
@@ -255,7 +310,7 @@ class TrainLoop:
         summary = self._evaluate(runner, chunk, totals, final=True)
         title = (
             f"{self.cfg['scenario']} {self.cfg['algo']}: final evaluation after "
-            f"{int(totals['decisions'].min())}+ decisions per seed"
+            f"{self.least(totals)}+ decisions per seed"
         )
         summary["decisions"] = totals["decisions"].tolist()
         table = lu.eval_markdown(summary, self.labels, title)
@@ -263,6 +318,9 @@ class TrainLoop:
         if baselines:
             summary["baselines"] = baselines
             table += "\n" + lu.baselines_markdown(summary, baselines, self.labels)
+        if self.halted.any():
+            summary["halted"] = self.halted.tolist()
+            summary["diverged"] = [list(x) for x in self.diverged]
         rdir.write_json(self.rd.final_json, summary)
         self.rd.final_md.write_text(table)
         self.log.flush()

@@ -8,7 +8,9 @@ key), ``make_env(scenario, env_overrides) -> (env, env_params)``,
 ``validate(learner_cfg, train_cfg, options)``. The real one is :mod:`experiments.backend`; the
 tests use ``tests/fake_trainer.py``. The trainer's functions act on ONE member:
 ``init(key, hparams) -> runner``, ``run_chunk(runner, n) -> (runner, metrics[T])``,
-``evaluate(runner, key, n_episodes) -> metrics[E]``; this module adds the [K, S] axes.
+``evaluate(runner, key, n_episodes) -> metrics[E]``, ``halt(runner, stop: bool[]) -> runner``
+(where ``stop``, the run ends now and stands still in later chunks); this module adds the
+[K, S] axes.
 
 Keys: member (k, s) is initialised with ``jax.random.key(seed_s)`` (the same for every setting:
 common random numbers across settings); evaluation e of chunk c uses
@@ -53,6 +55,7 @@ class Program:
         self._init = jax.jit(self._over_members(self.trainer.init))
         self._chunks: dict[int, Any] = {}
         self._evals: dict[int, Any] = {}
+        self._halt = jax.jit(self._over_members(self.trainer.halt), donate_argnums=0)
 
     # ---------------------------------------------------------------- batching
     def _over_members(self, fn):
@@ -126,6 +129,10 @@ class Program:
     def evaluate(self, runner: Any, chunk: int, n_episodes: int) -> Any:
         out = self._eval_fn(n_episodes)(runner, self.eval_keys(chunk))
         return jax.tree.map(np.asarray, out)
+
+    def halt(self, runner: Any, stop: np.ndarray) -> Any:
+        """End the members where ``stop`` (bool[K, S]) now; the input runner is donated."""
+        return self._halt(runner, jnp.asarray(stop, bool))
 
     def member(self, runner: Any, k: int, s: int) -> Any:
         return jax.tree.map(lambda x: x[k, s], runner)

@@ -118,15 +118,20 @@ def load_config_file(path: Path) -> dict[str, Any]:
         data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
     except (ValueError, tomllib.TOMLDecodeError) as e:
         raise ConfigError(f"--config {str(path)!r}: cannot parse ({e})") from None
+    return check_config_data(data, f"--config {str(path)!r}", ("set", "sweep"))
+
+
+def check_config_data(data: Any, where: str, tables: Sequence[str]) -> dict[str, Any]:
+    """``data`` if it holds only option names and the given tables of key = value."""
     if not isinstance(data, dict):
-        raise ConfigError(f"--config {str(path)!r}: top level must be a table/object")
-    allowed = set(OPTIONS) | {"set", "sweep"}
+        raise ConfigError(f"{where}: top level must be a table/object")
+    allowed = set(OPTIONS) | set(tables)
     bad = sorted(set(data) - allowed)
     if bad:
-        raise ConfigError(f"--config {str(path)!r}: unknown keys {bad}; allowed: {sorted(allowed)}")
-    for name in ("set", "sweep"):
+        raise ConfigError(f"{where}: unknown keys {bad}; allowed: {sorted(allowed)}")
+    for name in tables:
         if not isinstance(data.get(name, {}), dict):
-            raise ConfigError(f"--config {str(path)!r}: {name!r} must be a table of key = value")
+            raise ConfigError(f"{where}: {name!r} must be a table of key = value")
     return data
 
 
@@ -335,12 +340,7 @@ def resolve(
             raise ConfigError(f"{key!r} is both set (--set) and swept (--sweep); pick one")
     owned = owned_fields(out, backend)
     learner, train, env = apply_overrides(out["algo"], overrides, backend, owned)
-    resolved_settings = []
-    for setting in settings:
-        l_k, t_k, _ = apply_overrides(out["algo"], {**overrides, **setting}, backend, owned)
-        resolved_settings.append(
-            {key: _setting_value(key, l_k, t_k) for key in setting} if setting else {}
-        )
+    resolved_settings = _typed_settings(out["algo"], overrides, settings, backend, owned)
     validate = getattr(backend, "validate", None)
     if validate is not None:
         try:
@@ -356,6 +356,51 @@ def resolve(
     out["env"] = env
     out["learner"] = dataclasses.asdict(learner)
     out["train"] = {k: v for k, v in dataclasses.asdict(train).items() if k != "learner"}
+    return out
+
+
+def _typed_settings(algo, overrides, settings, backend, owned) -> list[dict[str, Any]]:
+    """Each setting's values as the config types them (``[{}]`` -> ``[{}]``)."""
+    out = []
+    for setting in settings:
+        l_k, t_k, _ = apply_overrides(algo, {**overrides, **setting}, backend, owned)
+        out.append({key: _setting_value(key, l_k, t_k) for key in setting} if setting else {})
+    return out
+
+
+def with_settings(
+    resolved: Mapping[str, Any], settings: Sequence[Mapping[str, Any]], backend: Any
+) -> dict[str, Any]:
+    """``resolved`` (a configuration without a sweep) with K explicit settings instead.
+
+    Each setting maps sweepable names (``backend.SWEEPABLE``: ``lr`` or ``learner.lr``) to
+    values; they are validated and typed as ``--sweep`` values are. Used by
+    :mod:`experiments.sweep`, whose settings are an optimiser's proposals rather than a grid.
+    """
+    if any(resolved["settings"]):
+        raise ConfigError("with_settings needs a configuration without --sweep")
+    if not settings:
+        raise ConfigError("with_settings needs at least one setting")
+    allowed = dict(backend.SWEEPABLE)
+    full_settings = []
+    for setting in settings:
+        full = {}
+        for key, value in setting.items():
+            name = allowed.get(key) or (key if key in allowed.values() else None)
+            if name is None:
+                raise ConfigError(
+                    f"{key!r} is not a vmappable hyperparameter; allowed: "
+                    f"{', '.join(sorted(allowed))}"
+                )
+            if name in resolved["set"] or name.split(".", 1)[-1] in resolved["set"]:
+                raise ConfigError(f"{key!r} is both set (--set) and searched; pick one")
+            full[name] = str(value)
+        full_settings.append(full)
+    owned = owned_fields(resolved, backend)
+    out = dict(resolved)
+    out["settings"] = _typed_settings(
+        resolved["algo"], resolved["set"], full_settings, backend, owned
+    )
     return out
 
 

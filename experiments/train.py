@@ -45,29 +45,7 @@ def build_parser(sweepable: Sequence[str] = ()) -> argparse.ArgumentParser:
         "name if unambiguous. "
         f"{sweep_names}Exit codes: 0 done, 2 bad option, 3 non-finite loss, 130 interrupted.",
     )
-    from gridworld import SCENARIOS
-    from qrainbow_jax.config import PRESETS
-
-    choices = {"scenario": SCENARIOS, "algo": PRESETS}
-    for name, (default, help_) in st.OPTIONS.items():
-        flag = "--" + name.replace("_", "-")
-        if name in choices:
-            help_ = f"{help_}: {', '.join(choices[name])}"
-        p.add_argument(
-            flag,
-            dest=name,
-            default=None,
-            metavar=name.upper(),
-            help=f"{help_} (default: {default})",
-        )
-    p.add_argument(
-        "--set",
-        dest="set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value; repeatable (default: none)",
-    )
+    add_run_options(p)
     p.add_argument(
         "--sweep",
         dest="sweep",
@@ -112,6 +90,33 @@ def build_parser(sweepable: Sequence[str] = ()) -> argparse.ArgumentParser:
         "evaluation)",
     )
     return p
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options every command that trains shares (``settings.OPTIONS``) and ``--set``."""
+    from gridworld import SCENARIOS
+    from qrainbow_jax.config import PRESETS
+
+    choices = {"scenario": SCENARIOS, "algo": PRESETS}
+    for name, (default, help_) in st.OPTIONS.items():
+        flag = "--" + name.replace("_", "-")
+        if name in choices:
+            help_ = f"{help_}: {', '.join(choices[name])}"
+        p.add_argument(
+            flag,
+            dest=name,
+            default=None,
+            metavar=name.upper(),
+            help=f"{help_} (default: {default})",
+        )
+    p.add_argument(
+        "--set",
+        dest="set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value; repeatable (default: none)",
+    )
 
 
 def enable_compilation_cache() -> None:

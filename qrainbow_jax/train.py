@@ -38,12 +38,15 @@ Public API (R = runs = seeds × settings, T = iterations of a chunk, E = n_envs,
         checkpoint before the call);
     ``jit_evaluate(runner [R], keys [R], n_episodes=cfg.eval_episodes) -> EvalMetrics [R, E']``.
     ``default_hparams(**overrides)``; ``done(runner) -> bool``: decisions >= total_decisions
-    (the host loops chunks until every run is done; a done run's chunks leave it unchanged).
+    or halted (the host loops chunks until every run is done; a done run's chunks leave it
+    unchanged); ``halt(runner, stop: bool[]) -> runner`` ends a run early where ``stop`` (a
+    pruned trial of a sweep, a diverged member).
 ``RunnerState`` (flax.struct): ``env_state`` [E], ``obs`` [E] (latest observation), ``held``
     f32[E, N, ...] (each agent's macro-observation at its last decision), ``actions`` i32[E, N],
     ``ep_return`` f32[E], ``learner`` (LearnerState), ``buffer`` (replay state), ``key``,
     ``hparams`` (TrainHyperParams), ``iteration`` i32[], ``decisions`` i32[] (robot
-    decisions), ``update_credit`` f32[], ``episodes`` i32[], ``nonfinite`` bool[] (sticky).
+    decisions), ``update_credit`` f32[], ``episodes`` i32[], ``nonfinite`` bool[] (sticky),
+    ``halted`` bool[] (set by ``Trainer.halt``).
 ``ChunkMetrics`` (flax.struct, every field [T]; ``as_dict()`` names ``ret`` "return"):
     ``decisions``, ``updates`` (cumulative), ``n_updates`` (this iteration), ``epsilon``,
     ``beta``, ``loss``, ``td_abs``, ``q_taken``, ``grad_norm`` (means over this iteration's
@@ -388,6 +391,7 @@ class RunnerState:
     update_credit: jax.Array
     episodes: jax.Array
     nonfinite: jax.Array
+    halted: jax.Array  # bool[]: stopped before its budget (``halt``); stands still from then
 
 
 @struct.dataclass
@@ -525,6 +529,7 @@ def init_runner(
         update_credit=zf,
         episodes=zi,
         nonfinite=jnp.zeros((), bool),
+        halted=jnp.zeros((), bool),
     )
 
 
@@ -741,11 +746,12 @@ def iteration(st: _Static, env_params: Any, r: RunnerState, _=None, active=True)
 def run_chunk(st: _Static, env_params: Any, r: RunnerState, n_iterations: int):
     """``n_iterations`` iterations in one ``lax.scan``. Returns (runner, ChunkMetrics [T]).
 
-    A run that starts the chunk with its budget spent (``decisions >= total_decisions``) stays
-    as it is through the chunk, with rows of no decisions: under a vmap every run stops after
-    the chunk in which it reaches its budget, as it would alone, however long the others go on.
+    A run that starts the chunk with its budget spent (``decisions >= total_decisions``) or
+    halted stays as it is through the chunk, with rows of no decisions: under a vmap every run
+    stops after the chunk in which it reaches its budget, as it would alone, however long the
+    others go on.
     """
-    active = r.decisions < st.cfg.total_decisions
+    active = (r.decisions < st.cfg.total_decisions) & ~r.halted
     body = lambda carry, x: iteration(st, env_params, carry, x, active)  # noqa: E731
     return jax.lax.scan(body, r, None, length=n_iterations)
 
@@ -790,7 +796,12 @@ class Trainer:
         return TrainHyperParams.from_config(self.cfg, **overrides)
 
     def done(self, runner: RunnerState) -> jax.Array:
-        return runner.decisions >= self.cfg.total_decisions
+        return (runner.decisions >= self.cfg.total_decisions) | runner.halted
+
+    @staticmethod
+    def halt(runner: RunnerState, stop: jax.Array) -> RunnerState:
+        """Where ``stop`` (``bool[]``), end the run now: it neither acts nor learns again."""
+        return runner.replace(halted=runner.halted | stop)
 
 
 def forward_networks(forward_conv: str, team_networks: Any) -> Any:

@@ -48,6 +48,7 @@ class Runner:
     ptr: jax.Array  # i32[]
     iteration: jax.Array  # i32[]
     decisions: jax.Array  # i32[]
+    halted: jax.Array  # bool[]
 
 
 def hyperparams(learner: Any, train: TrainConfig) -> dict[str, jax.Array]:
@@ -72,6 +73,7 @@ class FakeTrainer:
             ptr=jnp.int32(0),
             iteration=jnp.int32(0),
             decisions=jnp.int32(0),
+            halted=jnp.bool_(False),
         )
         return runner, hp
 
@@ -113,6 +115,7 @@ class FakeTrainer:
             ptr=runner.ptr + 1,
             iteration=runner.iteration + 1,
             decisions=runner.decisions + dec,
+            halted=runner.halted,
         )
         # A run with its budget spent stands still, as the real trainer's does.
         keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
@@ -122,9 +125,14 @@ class FakeTrainer:
         return (jax.tree.map(keep, moved, runner), hp), metrics
 
     def run_chunk(self, state: tuple[Runner, Any], n_iterations: int):
-        active = state[0].decisions < self.cfg.total_decisions
+        active = (state[0].decisions < self.cfg.total_decisions) & ~state[0].halted
         body = lambda carry, x: self._iteration(carry, x, active)  # noqa: E731
         return jax.lax.scan(body, state, None, length=n_iterations)
+
+    @staticmethod
+    def halt(state: tuple[Runner, Any], stop: jax.Array) -> tuple[Runner, Any]:
+        runner, hp = state
+        return runner.replace(halted=runner.halted | stop), hp
 
     def evaluate(self, state: tuple[Runner, Any], key: jax.Array, n_episodes: int):
         runner, _ = state

@@ -214,6 +214,7 @@ def test_example_configs_resolve():
     from experiments import settings as st
 
     files = sorted((Path(__file__).parents[1] / "experiments" / "configs").glob("*.*"))
+    files = [f for f in files if not f.name.startswith("search_")]  # sweep spaces: test_sweep
     assert files
     for f in files:
         data = st.load_config_file(f)

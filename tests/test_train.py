@@ -395,6 +395,19 @@ def test_a_run_that_has_its_budget_stands_still_while_the_others_go_on(trainer):
     assert bool(tr.done(runner)[fast]) and bool(tr.done(runner)[slow])
 
 
+def test_a_halted_run_stands_still_while_the_others_go_on(trainer):
+    """``Trainer.halt`` (a sweep's pruning) ends one run of two before its budget: in the next
+    chunk it stays exactly as it was, and the other one goes on learning."""
+    keys, hps = T.make_runs(jax.random.key(4), settings(trainer, 1e-3), 2)
+    runner, _ = trainer.jit_run_chunk(trainer.jit_init(keys, hps), 3 * CHUNK)
+    runner = jax.vmap(T.Trainer.halt)(runner, jnp.array([True, False]))
+    halted = jax.tree.map(lambda x: x[0], runner)  # a copy: the runner is donated
+    runner, m = trainer.jit_run_chunk(runner, 3 * CHUNK)
+    leaves_equal(jax.tree.map(lambda x: x[0], runner), halted)
+    assert not np.asarray(m.n_updates[0]).any() and int(m.n_updates[1].sum()) > 0
+    assert np.asarray(trainer.done(runner)).tolist() == [True, False]
+
+
 def test_updates_per_iteration_gives_every_run_the_same_count():
     """A fixed per-iteration schedule: floor((t+1)u) - floor(tu) updates at iteration t from
     the learning start, equal across vmapped seeds, and the vmapped runs equal single ones."""

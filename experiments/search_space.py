@@ -131,13 +131,8 @@ def parse_space(space: Any, sweepable: Mapping[str, str], where: str) -> dict[st
     if not isinstance(space, Mapping) or not space:
         raise st.ConfigError(f"{where}: needs a non-empty [space] table")
     out = {}
-    full_names = set(sweepable.values())
     for name, entry in space.items():
-        if name not in sweepable and name not in full_names:
-            raise st.ConfigError(
-                f"{where}: {name!r} cannot be searched: only vmappable hyperparameters can "
-                f"share a program; allowed: {', '.join(sorted(sweepable))}"
-            )
+        st.sweepable_key(name, sweepable, f"{where}: {name!r}")
         out[name] = parse_entry(name, entry, where)
     return out
 

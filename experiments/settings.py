@@ -271,18 +271,22 @@ def apply_overrides(
     return learner, train, env
 
 
+def sweepable_key(key: str, sweepable: Mapping[str, str], what: str) -> str:
+    """The full config key of a sweepable name (``lr`` or ``learner.lr``), else an error."""
+    full = sweepable.get(key) or (key if key in sweepable.values() else None)
+    if full is None:
+        raise ConfigError(
+            f"{what} is not a vmappable hyperparameter; allowed: {', '.join(sorted(sweepable))} "
+            "(structural settings change the program's shapes: run them separately)"
+        )
+    return full
+
+
 def sweep_settings(sweep: Mapping[str, Any], backend: Any) -> list[dict[str, str]]:
     """The grid of sweep values: a list of K ``{key: value}`` dicts (K = 1 without a sweep)."""
-    allowed = dict(backend.SWEEPABLE)
     names, values = [], []
     for key, vals in sweep.items():
-        full = allowed.get(key) or (key if key in allowed.values() else None)
-        if full is None:
-            raise ConfigError(
-                f"--sweep {key!r} is not a vmappable hyperparameter; allowed: "
-                f"{', '.join(sorted(allowed))} (structural settings cannot be swept: "
-                "run them separately)"
-            )
+        full = sweepable_key(key, backend.SWEEPABLE, f"--sweep {key!r}")
         if isinstance(vals, str):
             vals = [v for v in vals.split(",") if v.strip()]
         if not isinstance(vals, list | tuple) or not vals:
@@ -381,17 +385,11 @@ def with_settings(
         raise ConfigError("with_settings needs a configuration without --sweep")
     if not settings:
         raise ConfigError("with_settings needs at least one setting")
-    allowed = dict(backend.SWEEPABLE)
     full_settings = []
     for setting in settings:
         full = {}
         for key, value in setting.items():
-            name = allowed.get(key) or (key if key in allowed.values() else None)
-            if name is None:
-                raise ConfigError(
-                    f"{key!r} is not a vmappable hyperparameter; allowed: "
-                    f"{', '.join(sorted(allowed))}"
-                )
+            name = sweepable_key(key, backend.SWEEPABLE, repr(key))
             if name in resolved["set"] or name.split(".", 1)[-1] in resolved["set"]:
                 raise ConfigError(f"{key!r} is both set (--set) and searched; pick one")
             full[name] = str(value)

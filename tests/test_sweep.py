@@ -123,7 +123,7 @@ def test_a_structural_key_cannot_be_searched():
     with pytest.raises(st.ConfigError) as err:
         ss.parse_space({"n_envs": {"low": 1, "high": 8}}, fake_trainer.SWEEPABLE, "f")
     msg = str(err.value)
-    assert "'n_envs' cannot be searched" in msg and "gamma, lr, seed_noise" in msg
+    assert "'n_envs' is not a vmappable hyperparameter" in msg and "gamma, lr, seed_noise" in msg
 
 
 def test_the_grid_sampler_needs_discrete_entries():

@@ -38,6 +38,7 @@ import numpy as np
 from experiments import paper, stats
 from experiments import run_dir as rdir
 from experiments import settings as st
+from qrainbow_jax.config import upgrade_stored
 
 EXIT_BAD_OPTIONS = 2
 # canonical name here -> name in final_eval.json
@@ -370,7 +371,8 @@ def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dic
     Returns ``{ALGO: record}``. A record whose scenario, budget, episodes or resolved
     configuration differ is dropped, and the message says which; a configuration field the
     stored record lacks was added to the code after it ran (new switches default to the old
-    behaviour), so it is listed, not counted as a difference.
+    behaviour), and one the code no longer has was removed as never read
+    (``config.REMOVED_FIELDS``, ``config.upgrade_stored``): both are listed, not counted.
     """
     path = args.out.with_suffix(".json")
     if not path.is_file():
@@ -385,9 +387,12 @@ def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dic
         if diff:
             print(f"{algo}: dropped from {path}: {', '.join(diff)}", file=sys.stderr)
             continue
-        stored = record.get("config", {})
+        stored = dict(record.get("config", {}))
         sets = [f"{k}={v}" for k, v in stored.get("set", {}).items()]
         want = expected_config(args, algo, sets)
+        upgraded = []  # removed fields (never read) and renamed aliases: what ran is the same
+        if isinstance(stored.get("learner"), dict):
+            stored["learner"], upgraded = upgrade_stored(stored["learner"])
         changed, added = config_differences(stored, want)
         if changed:
             print(
@@ -397,6 +402,7 @@ def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dic
             )
             continue
         note = f"; fields added since: {', '.join(added)}" if added else ""
+        note += f"; read as today's: {', '.join(upgraded)}" if upgraded else ""
         print(f"{algo}: kept from {path} (same budget and configuration{note})", file=sys.stderr)
         kept[algo] = record
     return kept

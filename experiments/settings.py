@@ -140,6 +140,10 @@ def _lookup(key: str, learner: Any, train: Any, backend: Any) -> tuple[str, str]
     from qrainbow_jax import config as qc
 
     learner_keys = _learner_keys(learner, qc)
+    try:
+        qc.refuse_removed(key.removeprefix("learner."))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     owned = getattr(backend, "CLI_OWNED", {})
     for name, option in owned.items():
         if key in (name, f"train.{name}"):

@@ -22,14 +22,23 @@ DISTRIBUTIONAL = ("off", "qr")
 DISCOUNT_MODES = ("duration", "per_decision")
 LOSSES = ("mse", "huber")
 OPTIMISERS = ("adam", "sgd")
-TARGET_UPDATES = ("hard", "soft")
 IS_NORMS = ("batch", "buffer")
 BUSY_OBS = ("held", "current")
 IQL_REWARDS = ("team", "agent")
 IQL_TRANSITIONS = ("joint", "own")
 HEAD_INITS = ("sum", "plain")
-FORWARD_CONVS = ("auto", "matmul", "xla")
-DUELING_MEAN = ("all", "available")
+FORWARD_CONVS = ("xla", "matmul")
+# Fields that were validated but never read, removed; a config naming one gets this reason.
+REMOVED_FIELDS = {
+    "network.dueling_mean_over": "the dueling head's mean is always over every action",
+    "mixer.nonlinear": "Qatten is only implemented linear in the Q_i (as IGM needs)",
+    "mixer.mask_dead": "no learner passes the agents' liveness to the mixer",
+    "mixer.qmix_embed_dim": "QMIX's hidden width is mixer.embed_dim",
+    "target_update": "tau decides it: 1.0 copies the online network every target_period "
+    "updates, below 1 moves the target by tau at those updates",
+}
+# Values renamed when their alias was removed (stored configurations are read with these).
+RENAMED_VALUES = {"forward_conv": {"auto": "xla"}}
 
 
 def _choice(cls: str, field: str, value: Any, choices: tuple[str, ...]) -> None:
@@ -85,7 +94,6 @@ class NetworkConfig:
     state_embed_dim: int = 256
     obs_last_action: bool = True
     obs_agent_id: bool = True
-    dueling_mean_over: str = "all"
     noisy_sigma0: float = 0.5
     pixel_hidden: int = 0
 
@@ -103,7 +111,6 @@ class NetworkConfig:
         _range(n, "state_embed_dim", self.state_embed_dim, 1, integer=True)
         _bool(n, "obs_last_action", self.obs_last_action)
         _bool(n, "obs_agent_id", self.obs_agent_id)
-        _choice(n, "dueling_mean_over", self.dueling_mean_over, DUELING_MEAN)
         _range(n, "noisy_sigma0", self.noisy_sigma0, 0.0)
         _range(n, "pixel_hidden", self.pixel_hidden, 0, integer=True)
 
@@ -118,10 +125,7 @@ class MixerConfig:
     hypernet_embed: int = 64
     weighted_head: bool = True
     state_bias: bool = True
-    nonlinear: bool = False
-    mask_dead: bool = False
     attend_reg_coef: float = 0.01
-    qmix_embed_dim: int = 32
     # Qatten's head weights w_h = |MLP(e)|: "sum" starts the last bias at N/H so that
     # k_i = Σ_h w_h λ_hi ≈ 1 and Q_tot ≈ c(s) + Σ_i Q_i at init; "plain" (zero bias) leaves
     # w_h at the scale of the state embedding (≈ 0.02 on the grid world's state maps)
@@ -133,8 +137,7 @@ class MixerConfig:
         _range(n, "n_heads", self.n_heads, 1, integer=True)
         _range(n, "embed_dim", self.embed_dim, 1, integer=True)
         _range(n, "hypernet_embed", self.hypernet_embed, 1, integer=True)
-        _range(n, "qmix_embed_dim", self.qmix_embed_dim, 1, integer=True)
-        for f in ("weighted_head", "state_bias", "nonlinear", "mask_dead"):
+        for f in ("weighted_head", "state_bias"):
             _bool(n, f, getattr(self, f))
         _range(n, "attend_reg_coef", self.attend_reg_coef, 0.0)
         _choice(n, "head_init", self.head_init, HEAD_INITS)
@@ -220,14 +223,13 @@ class LearnerConfig:
     weight_decay: float = 1e-4
     adam_eps: float = 1e-8
     gamma: float = 0.98
-    target_update: str = "hard"
     target_period: int = 1000
     tau: float = 1.0
     # convolutions of the passes that take no gradient (next-state argmax, target network,
     # acting and evaluation in the trainer):
     # "xla" (lax.conv, one convolution per run under a vmap over runs; faster), "matmul"
-    # (MatmulConv's patches + matrix product, as the differentiated pass), "auto" (= "xla")
-    forward_conv: str = "auto"
+    # (MatmulConv's patches + matrix product, as the differentiated pass)
+    forward_conv: str = "xla"
 
     def __post_init__(self) -> None:
         n = "LearnerConfig"
@@ -270,21 +272,10 @@ class LearnerConfig:
         _range(n, "weight_decay", self.weight_decay, 0.0)
         _range(n, "adam_eps", self.adam_eps, 0.0, lo_open=True)
         _range(n, "gamma", self.gamma, 0.0, 1.0)
-        _choice(n, "target_update", self.target_update, TARGET_UPDATES)
         _range(n, "target_period", self.target_period, 1, integer=True)
         _range(n, "tau", self.tau, 0.0, 1.0, lo_open=True)
-        if self.target_update == "hard" and self.tau != 1.0:
-            raise ValueError(f"{n}.tau={self.tau!r} must be 1.0 with target_update='hard'")
 
     # derived values
-    @property
-    def per(self) -> bool:
-        return self.replay.per
-
-    @property
-    def mixer_kind(self) -> str:
-        return self.mixer.kind
-
     @property
     def windowed(self) -> bool:
         """The learner reads windows of replayed records ([B, n] batches)."""
@@ -373,6 +364,7 @@ def with_values(cfg: LearnerConfig, overrides: Mapping[str, Any]) -> LearnerConf
     sub: dict[str, dict[str, Any]] = {k: {} for k in _SUB}
     top_fields = {f.name for f in dataclasses.fields(LearnerConfig)}
     for key, value in overrides.items():
+        refuse_removed(key)
         if "." in key:
             section, field = key.split(".", 1)
             if section not in _SUB:
@@ -398,6 +390,35 @@ def with_values(cfg: LearnerConfig, overrides: Mapping[str, Any]) -> LearnerConf
             base = top.get(section, getattr(cfg, section))
             top[section] = dataclasses.replace(base, **values)
     return dataclasses.replace(cfg, **top)
+
+
+def refuse_removed(key: str) -> None:
+    """A clear error for a field that no longer exists (``REMOVED_FIELDS``)."""
+    for full, why in REMOVED_FIELDS.items():
+        if key in (full, full.split(".")[-1]):
+            raise ValueError(f"config field {full!r} was removed: {why}")
+
+
+def upgrade_stored(learner: Mapping[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """A stored ``LearnerConfig`` dict (a run's config.json) in the present field set.
+
+    Returns the dict without ``REMOVED_FIELDS`` and with ``RENAMED_VALUES`` applied, and the
+    dotted keys so changed: neither changed what ran (removed fields were never read, renamed
+    values were aliases), so comparisons list them rather than count them.
+    """
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in learner.items()}
+    notes = []
+    for full in REMOVED_FIELDS:
+        *section, field = full.split(".")
+        table = out[section[0]] if section and section[0] in out else out
+        if field in table:
+            del table[field]
+            notes.append(f"{full} (removed)")
+    for field, names in RENAMED_VALUES.items():
+        if out.get(field) in names:
+            notes.append(f"{field} {out[field]!r} = {names[out[field]]!r}")
+            out[field] = names[out[field]]
+    return out, notes
 
 
 def preset(name: str, task: str = "robot", **overrides: Any) -> LearnerConfig:

@@ -16,7 +16,8 @@ Public API
       it with its own ``state_encoder`` (None = identity, for vector states).
     * agent_features: f32[B, N, U], Qatten keys u_i (required for "qatten"; ignored otherwise);
       ``stop_gradient`` is applied when ``stop_gradient_features`` (docs/algorithm.md §2.5).
-    * alive: bool[B, N] | None, Qatten ``mask_dead`` (dead agents' logits → −1e9). Off by default.
+    * alive: bool[B, N] | None: dead agents' logits → −1e9 (the Qatten authors' mask_dead; no
+      learner passes it).
     * q_tot: "none" → qs unchanged (f32[B, N] or f32[B, N, K]: independent learners);
       "vdn"/"qmix"/"qatten" → f32[B] or f32[B, K].
     * aux (always): "attend_reg" f32[B] = Σ_h mean_i logit_{h,i}² on the UNSCALED logits (0 for
@@ -27,7 +28,7 @@ Public API
       and "entropy" f32[B, H] (per-head entropy of λ, ≤ log N).
 ``mix_linear(weights f32[B, N], bias f32[B], qs f32[B, N] | f32[B, N, K]) -> f32[B] | f32[B, K]``
 
-Qatten (exact math, docs/algorithm.md §3.2; ``nonlinear=False`` is the only mode, as IGM requires):
+Qatten (exact math, docs/algorithm.md §3.2; linear in the q_i, the only form, as IGM requires):
     e = e_s(s); query_h = W2_h ReLU(W1 e + b) (no bias on W2); key_{h,i} = W_k,h u_i (no bias);
     logit_{h,i} = <query_h, key_{h,i}>; λ_{h,i} = softmax_i(logit_{h,i}/√d);
     w_h = |MLP_{64}(e)| (or 1); c(s) = MLP_{32}(e) (or 0); Q_tot = c + Σ_h w_h Σ_i λ_{h,i} q_i.

@@ -807,18 +807,15 @@ class Trainer:
 def forward_networks(forward_conv: str, team_networks: Any) -> Any:
     """The team networks for the learner's passes without gradient, or None (the same ones).
 
-    ``forward_conv`` is ``LearnerConfig.forward_conv``; "auto" picks "xla": XLA:CPU's
+    ``forward_conv`` is ``LearnerConfig.forward_conv``: "xla" (the default; XLA:CPU's
     convolution is faster than ``MatmulConv`` for a forward pass, for one run and, as it runs
-    one convolution per run under a vmap over runs, for many (``python -m
-    benchmarks.conv_in_loop``: 1.4 against 2.2 ms for one seed, 3.5 against 4.8 ms per seed
-    with 64). Both compute the same function of the same parameters (tests/test_networks.py).
+    one convolution per run under a vmap over runs, for many: docs/results.md) or "matmul"
+    (None: the differentiated pass's ``MatmulConv`` everywhere). Both compute the same function
+    of the same parameters (tests/test_networks.py).
     """
-    impl = forward_conv
-    if impl == "auto":
-        impl = "xla"
-    if impl == "matmul" or not hasattr(team_networks, "with_conv_impl"):
+    if forward_conv == "matmul" or not hasattr(team_networks, "with_conv_impl"):
         return None
-    return team_networks.with_conv_impl(impl)
+    return team_networks.with_conv_impl(forward_conv)
 
 
 def make_trainer(

@@ -11,21 +11,23 @@ from qrainbow_jax.config import (
     NetworkConfig,
     ReplayConfig,
     preset,
+    upgrade_stored,
     with_overrides,
+    with_values,
 )
 
 
 def test_defaults_are_qrainbow_robot():
     cfg = LearnerConfig()
-    assert cfg.mixer.kind == "qatten" and cfg.double_q and cfg.dueling and cfg.per
+    assert cfg.mixer.kind == "qatten" and cfg.double_q and cfg.dueling and cfg.replay.per
     assert cfg.async_macro and cfg.discount_mode == "duration"
     assert cfg.mixer.n_heads == 4 and cfg.mixer.embed_dim == 32 and cfg.mixer.hypernet_embed == 64
-    assert cfg.mixer.weighted_head and cfg.mixer.state_bias and not cfg.mixer.nonlinear
+    assert cfg.mixer.weighted_head and cfg.mixer.state_bias
     assert cfg.mixer.attend_reg_coef == 0.01 and cfg.mixer.head_init == "sum"
     assert (cfg.replay.alpha, cfg.replay.beta0, cfg.replay.eps) == (0.5, 0.4, 1e-6)
     assert cfg.replay.batch_size == 32 and cfg.replay.capacity == 10_000
     assert (cfg.optimiser, cfg.lr, cfg.momentum, cfg.weight_decay) == ("sgd", 0.01, 0.9, 1e-4)
-    assert cfg.target_update == "hard" and cfg.target_period == 1000
+    assert cfg.tau == 1.0 and cfg.target_period == 1000 and cfg.forward_conv == "xla"
     assert not cfg.bootstrap_on_truncation and cfg.loss == "mse"
     assert cfg.multistep == "none" and cfg.distributional == "off" and not cfg.noisy
 
@@ -50,8 +52,7 @@ def test_frozen():
         (lambda: LearnerConfig(loss="l1"), ["LearnerConfig.loss", "huber"]),
         (lambda: LearnerConfig(optimiser="rmsprop"), ["optimiser", "adam", "sgd"]),
         (lambda: LearnerConfig(target_period=0), ["target_period", "integer"]),
-        (lambda: LearnerConfig(target_update="soft", tau=0.0), ["tau", "(0.0, 1.0]"]),
-        (lambda: LearnerConfig(tau=0.5), ["tau", "hard"]),
+        (lambda: LearnerConfig(tau=0.0), ["tau", "(0.0, 1.0]"]),
         (lambda: LearnerConfig(n_steps=0), ["n_steps"]),
         (lambda: LearnerConfig(double_q="yes"), ["double_q", "bool"]),
         (lambda: LearnerConfig(grad_clip=0.0), ["grad_clip"]),
@@ -60,7 +61,7 @@ def test_frozen():
         (lambda: ReplayConfig(capacity=8, batch_size=32), ["batch_size", "capacity"]),
         (lambda: MixerConfig(attend_reg_coef=-1.0), ["attend_reg_coef"]),
         (lambda: MixerConfig(head_init="ones"), ["head_init", "'ones'", "'sum'", "'plain'"]),
-        (lambda: LearnerConfig(forward_conv="gpu"), ["forward_conv", "'gpu'", "'auto'", "'xla'"]),
+        (lambda: LearnerConfig(forward_conv="gpu"), ["forward_conv", "'gpu'", "'xla'", "'matmul'"]),
     ],
 )
 def test_bad_values_name_field_value_and_range(make, words):
@@ -73,12 +74,12 @@ def test_bad_values_name_field_value_and_range(make, words):
 def test_presets():
     assert set(PRESETS) >= {"qrainbow", "qatten", "qmix", "vdn", "iql", "iql_sim"}
     q = preset("qrainbow")
-    assert q.mixer.kind == "qatten" and q.double_q and q.dueling and q.per and q.async_macro
+    assert q.mixer.kind == "qatten" and q.double_q and q.dueling and q.replay.per and q.async_macro
     for name, kind in [("qatten", "qatten"), ("qmix", "qmix"), ("vdn", "vdn"), ("iql", "none")]:
         c = preset(name)
-        assert c.mixer.kind == kind and not c.dueling and not c.per and c.double_q
+        assert c.mixer.kind == kind and not c.dueling and not c.replay.per and c.double_q
     sim = preset("iql_sim")
-    assert sim.mixer.kind == "none" and sim.double_q and not sim.per and not sim.dueling
+    assert sim.mixer.kind == "none" and sim.double_q and not sim.replay.per and not sim.dueling
     assert (sim.optimiser, sim.lr, sim.momentum, sim.weight_decay) == ("sgd", 0.01, 0.9, 1e-4)
     assert (sim.loss, sim.grad_clip, sim.discount_mode, sim.gamma) == (
         "huber",
@@ -100,7 +101,7 @@ def test_preset_errors_and_overrides():
     with pytest.raises(ValueError, match="preset.task"):
         preset("qmix", task="atari")
     c = preset("qrainbow", mixer__kind="vdn", per=False, lr=0.5, n_quantiles=8)
-    assert c.mixer.kind == "vdn" and not c.per and c.lr == 0.5 and c.n_quantiles == 8
+    assert c.mixer.kind == "vdn" and not c.replay.per and c.lr == 0.5 and c.n_quantiles == 8
     with pytest.raises(ValueError, match="unknown config field 'learning_rate'"):
         preset("qmix", learning_rate=1.0)
     with pytest.raises(ValueError, match="ReplayConfig.alpha"):
@@ -120,7 +121,7 @@ def test_with_overrides_parses_types():
         "network.trunk_channels=8,16",
         "replay.alpha=0.6",
     )
-    assert cfg.mixer.kind == "qmix" and cfg.lr == 1e-3 and not cfg.per and not cfg.double_q
+    assert cfg.mixer.kind == "qmix" and cfg.lr == 1e-3 and not cfg.replay.per and not cfg.double_q
     assert cfg.target_period == 500 and cfg.multistep == "nstep" and cfg.n_steps == 5
     assert cfg.network.trunk_channels == (8, 16) and cfg.replay.alpha == 0.6
     with pytest.raises(ValueError, match="key=value"):
@@ -131,3 +132,29 @@ def test_with_overrides_parses_types():
         with_overrides(cfg, "mixer.heads=2")
     with pytest.raises(ValueError, match="MixerConfig.kind"):
         with_overrides(cfg, "mixer.kind=qtran")
+
+
+@pytest.mark.parametrize(
+    "key",
+    ["target_update", "mixer.nonlinear", "mask_dead", "qmix_embed_dim", "dueling_mean_over"],
+)
+def test_removed_fields_get_a_clear_error(key):
+    with pytest.raises(ValueError) as e:
+        with_values(LearnerConfig(), {key: 1})
+    assert "was removed" in str(e.value) and key.split(".")[-1] in str(e.value)
+
+
+def test_stored_configurations_are_read_without_the_removed_fields():
+    stored = dataclasses.asdict(LearnerConfig())
+    stored["target_update"] = "hard"
+    stored["forward_conv"] = "auto"
+    stored["mixer"]["nonlinear"] = False
+    stored["network"]["dueling_mean_over"] = "all"
+    upgraded, notes = upgrade_stored(stored)
+    assert upgraded == dataclasses.asdict(LearnerConfig())
+    assert notes == [
+        "network.dueling_mean_over (removed)",
+        "mixer.nonlinear (removed)",
+        "target_update (removed)",
+        "forward_conv 'auto' = 'xla'",
+    ]

@@ -172,7 +172,7 @@ def test_target_gets_no_gradient_and_updates_on_period(mixer):
 
 
 def test_soft_target_update():
-    cfg = preset("qrainbow", mixer__kind="vdn", target_update="soft", tau=0.25, target_period=1)
+    cfg = preset("qrainbow", mixer__kind="vdn", tau=0.25, target_period=1)
     batch = random_batch(jax.random.key(0))
     ls = mlp_learner(cfg, batch)
     old = ls.target_params

@@ -309,12 +309,12 @@ def test_nstep_trainer_updates_with_finite_losses():
 
 
 def test_forward_networks_choice():
-    """forward_conv="auto": lax.conv in the no-gradient passes for any number of runs."""
+    """forward_conv="xla" (the default): lax.conv in the no-gradient passes for any number of
+    runs; "matmul" keeps the differentiated pass's MatmulConv everywhere."""
     from qrainbow_jax.networks import MLPAgent, QMapNet
     from qrainbow_jax.team import TeamNetworks
 
     team = TeamNetworks((0, 0), (QMapNet(1, width=8),))
-    assert T.forward_networks("auto", team).modules[0].conv_impl == "xla"
     assert T.forward_networks("xla", team).modules[0].conv_impl == "xla"
     assert T.forward_networks("matmul", team) is None
     assert T.forward_networks("xla", MLPAgent(4)) is None  # no convolutions to swap

@@ -44,7 +44,7 @@ on a 4× coarser grid and the full-resolution map is produced by a pixel-shuffle
     dueling V: MLP 32 → 32 → K on the pooled features.
 Every convolution is a ``MatmulConv`` (patches + one matrix product; the same parameters as
 ``nn.Conv``): inside the trainer's update loop XLA:CPU computes ``nn.Conv``'s kernel gradient
-15x slower than alone (``python -m benchmarks.conv_in_loop``: 252 vs 12 ms for 128 maps), the
+15x slower than alone (``python -m scripts.conv_in_loop``: 252 vs 12 ms for 128 maps), the
 matrix product's at the same speed in and out of loops (16.5 ms).
 26 881 parameters (C = 5 input channels, C_a = 2), ~0.9 M multiply-adds per 24×24 map (the
 reference's ResNet-18 FCN on 96×96 maps, docs/simulation.md §10: ~300× more). Timing:
@@ -90,7 +90,7 @@ def _lax_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
 def _kernelwise_conv(stride: int):
     """``_lax_conv`` whose ``vmap`` over kernels runs one plain convolution per kernel
     (``lax.map``) instead of the grouped convolution that ``vmap`` makes of it, which XLA:CPU
-    runs several times slower (``python -m benchmarks.conv_in_loop``). A ``vmap`` over the maps
+    runs several times slower (``python -m scripts.conv_in_loop``). A ``vmap`` over the maps
     alone only adds a leading axis. Forward only: ``custom_vmap`` has no reverse-mode rule, so
     ``impl="xla"`` serves the passes that take no gradient."""
 
@@ -116,7 +116,7 @@ class MatmulConv(nn.Module):
     Same parameters (``kernel`` f32[kh, kw, C_in, C_out], ``bias``), initialisation and outputs
     as ``nn.Conv`` with the same settings, but XLA:CPU differentiates it far faster inside
     compiled loops: there the kernel gradient of ``lax.conv_general_dilated`` runs 15-40x slower
-    than on its own (``python -m benchmarks.conv_in_loop``), while a dot's gradient does not.
+    than on its own (``python -m scripts.conv_in_loop``), while a dot's gradient does not.
 
     ``impl="xla"`` computes the same function with ``lax.conv_general_dilated`` instead: faster
     for a forward pass that is never differentiated (a target network, an argmax). Under a

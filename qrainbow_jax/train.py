@@ -242,7 +242,7 @@ class TrainConfig:
 
 # The reference discounts once per robot macro-action by 0.85 (its DQN target on each robot's own
 # transition). A robot's macro-action on 4L-SmallEmpty lasts 4.9 primitive steps on average
-# (``python -m benchmarks.macro_durations``), so the per-primitive-step γ of the team learner is
+# (``python -m scripts.macro_durations``), so the per-primitive-step γ of the team learner is
 # 0.85 ** (1 / 4.9) = 0.967: the same discount per macro-action, not per joint record.
 REFERENCE_GAMMA_PER_MACRO_ACTION = 0.85
 MEAN_ROBOT_MACRO_ACTION_STEPS = 4.9

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks import macro_durations as md
 from qrainbow_jax.train import REFERENCE_GAMMA_PER_MACRO_ACTION, make_train_config, robot_gamma
+from scripts import macro_durations as md
 
 
 def test_robot_macro_durations_are_the_time_between_a_robots_decisions():

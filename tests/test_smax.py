@@ -666,7 +666,7 @@ def test_qmix_starts_near_vdns_scale_on_random_play_states():
     """With PyMARL2's initialisation of the hypernetworks, Σ_i ∂Q_tot/∂q_i at initialisation is
     0.1-0.5 per agent on the states of random 3m episodes (flax's LeCun default: about 1.9;
     VDN: exactly 1), and the state bias stays far below the episode return's bound of 2."""
-    from benchmarks.mixer_scale import qmix_gain_at_init
+    from scripts.mixer_scale import qmix_gain_at_init
 
     f = qmix_gain_at_init("3m", inits=3)
     assert 0.1 < f["gain_mean"] / f["n_agents"] < 0.5, f

@@ -1,6 +1,6 @@
 """Can the Q-map network represent the value of an action that the shaped reward pays for?
 
-    python -m benchmarks.qmap_probe [--scenario 1L-SmallEmpty] [--steps 6000] [--episodes 12]
+    python -m scripts.qmap_probe [--scenario 1L-SmallEmpty] [--steps 6000] [--episodes 12]
                                     [--target progress|pick]
 
 Collects local maps of robot 0 under the random policy, draws one random action (channel, row,
@@ -117,7 +117,7 @@ def fit(maps, actions, targets, train, dueling: bool, steps: int, key: jax.Array
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.qmap_probe", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m scripts.qmap_probe", description=__doc__)
     ap.add_argument("--scenario", default="1L-SmallEmpty")
     ap.add_argument("--episodes", type=int, default=12)
     ap.add_argument("--steps-per-episode", type=int, default=1000)

@@ -1,6 +1,6 @@
 """How long is a macro-action? The evidence behind the robot task's γ.
 
-``python -m benchmarks.macro_durations [--scenario 4L-SmallEmpty] [--steps 600]`` steps one
+``python -m scripts.macro_durations [--scenario 4L-SmallEmpty] [--steps 600]`` steps one
 environment with the random and the scripted policy and prints two distributions: the joint
 transition's duration (primitive steps until some robot's macro-action ends, ``info["duration"]``)
 and a robot's own macro-action duration (primitive steps from one of its decisions to its next).
@@ -94,7 +94,7 @@ def held_self_terms(
 def main(argv: list[str] | None = None) -> None:
     from qrainbow_jax.train import make_train_config
 
-    p = argparse.ArgumentParser(prog="python -m benchmarks.macro_durations", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m scripts.macro_durations", description=__doc__)
     p.add_argument("--scenario", default="4L-SmallEmpty")
     p.add_argument("--steps", type=int, default=600, help="joint transitions per policy")
     p.add_argument("--seed", type=int, default=0)

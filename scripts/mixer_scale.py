@@ -1,6 +1,6 @@
 """How much the agents count in Qatten's Q_tot: the mixing weights k_i(s) on grid-world records.
 
-``python -m benchmarks.mixer_scale [--scenario 4L-SmallEmpty] [--seeds 3]`` initialises the
+``python -m scripts.mixer_scale [--scenario 4L-SmallEmpty] [--seeds 3]`` initialises the
 ``make train`` learner with each ``mixer.head_init`` ("sum", "plain") and prints, over the records
 of 40 iterations of random play, the mean and std of k_i = Σ_h w_h λ_hi, of c(s) and of the
 chosen per-agent Q_i. ``--run RUN_DIR`` instead loads a run's latest checkpoint and prints the

@@ -1,6 +1,6 @@
 """Why QMapNet uses ``MatmulConv``: XLA:CPU's convolution gradient inside compiled loops.
 
-Run as ``python -m benchmarks.conv_in_loop``: times ``jax.grad`` of a Q-map loss (one Q value
+Run as ``python -m scripts.conv_in_loop``: times ``jax.grad`` of a Q-map loss (one Q value
 per map, as a TD loss picks) for 128 maps (32 samples × 4 robots, 24 × 24 × 5) through the
 QMapNet layer stack built from ``nn.Conv`` and from ``MatmulConv``, each jitted alone and inside
 a ``lax.fori_loop`` (where the trainer runs its updates). Prints ms per gradient, then ms per

@@ -1,6 +1,6 @@
 """Time one training chunk of Qrainbow on 4L-SmallEmpty (1 seed, 8 envs) and report ms per update.
 
-Run as ``python -m benchmarks.train_chunk_timing [CAPACITY [LEARNING_STARTS]]`` (default replay
+Run as ``python -m scripts.train_chunk_timing [CAPACITY [LEARNING_STARTS]]`` (default replay
 capacity 10,000; learning starts after 64 decisions; a huge LEARNING_STARTS times acting alone).
 Compiles and warms up with one 20-iteration chunk past the learning start, then times the next.
 """

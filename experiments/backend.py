@@ -100,13 +100,6 @@ def greedy_policy(program: Any, member: Any):
 
 
 BASELINES = ("random", "scripted")
-# evaluation metric name -> gridworld.evaluate.EvalResult field
-_BASELINE_METRICS = {
-    "time_cost": "time_cost_s",
-    "robot_collisions": "robot_collisions",
-    "cubes_delivered": "cubes_delivered",
-    "return": "team_return",
-}
 
 
 def baselines(program: Any, key: Any, n_episodes: int) -> dict[str, dict[str, float]]:
@@ -126,7 +119,8 @@ def baselines(program: Any, key: Any, n_episodes: int) -> dict[str, dict[str, fl
             program.env, fns[name], jax.random.fold_in(key, i), n_episodes, program.env_params
         )
         row: dict[str, float] = {"episodes": n_episodes}
-        for ours, theirs in _BASELINE_METRICS.items():
-            row[f"{ours}_mean"], row[f"{ours}_std"] = res.mean_std(theirs)
+        for field in ("time_cost", "robot_collisions", "cubes_delivered", "ret"):
+            metric = "return" if field == "ret" else field
+            row[f"{metric}_mean"], row[f"{metric}_std"] = res.mean_std(field)
         out[name] = row
     return out

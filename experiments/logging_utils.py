@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 
 EPISODE_SUMS = ("time_cost", "cubes", "collisions", "return", "won")
-# canonical evaluation metric -> accepted names in the trainer's EvalMetrics
-EVAL_ALIASES = {
-    "time_cost": ("time_cost", "time_cost_s", "clock_seconds"),
-    "robot_collisions": ("robot_collisions", "collisions"),
-    "cubes_delivered": ("cubes_delivered", "cubes"),
-    "return": ("return", "ret", "episode_return"),
-    "win_rate": ("win_rate", "won", "win"),
+# evaluation metric of the logs and tables -> its key in EvalMetrics.as_dict()
+EVAL_KEYS = {
+    "time_cost": "time_cost",
+    "robot_collisions": "robot_collisions",
+    "cubes_delivered": "cubes_delivered",
+    "return": "return",
+    "win_rate": "won",
 }
 EVAL_LABELS = {
     "time_cost": "time cost (s)",
@@ -315,11 +315,9 @@ def eval_episodes(metrics: Any) -> dict[str, np.ndarray]:
     """Canonical per-episode arrays [K, S, E] of an evaluation (known metrics only)."""
     d = {k: np.asarray(v) for k, v in metrics_as_dict(metrics).items()}
     out = {}
-    for canon, names in EVAL_ALIASES.items():
-        for n in names:
-            if n in d and d[n].ndim == 3:
-                out[canon] = d[n].astype(np.float64)
-                break
+    for metric, key in EVAL_KEYS.items():
+        if key in d and d[key].ndim == 3:
+            out[metric] = d[key].astype(np.float64)
     return out
 
 

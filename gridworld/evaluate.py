@@ -7,12 +7,16 @@ that step's ``info``, which still belongs to the finished episode).
 
 Metrics per episode (the paper's Table III/IV and docs/simulation.md §9):
 
-* ``time_cost_s``: simulated seconds until the episode ended (reference sim steps / 240),
+* ``time_cost``: simulated seconds until the episode ended (reference sim steps / 240),
 * ``robot_collisions``: the reference's team count (sum of per-macro-action robot-hit flags),
 * ``obstacle_collisions``, ``cubes_delivered``, ``decisions`` (robot decisions),
 * ``primitive_steps`` (grid-world clock), ``terminated`` (every cube delivered/rescued),
   ``truncated`` (inactivity cutoff) and ``capped`` (the safety cap on macro-steps was hit; such
-  an episode did not end and its numbers are a lower bound).
+  an episode did not end and its numbers are a lower bound),
+* ``ret``: the undiscounted team return (``"return"`` in summaries, logs and tables).
+
+These are the trainer's names (:class:`qrainbow_jax.evaluation.EvalMetrics`), so a baseline
+policy's row and a trained team's row are read the same way.
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ class EvalResult:
     scenario: str
     policy: str
     n_cubes: int
-    time_cost_s: np.ndarray
+    time_cost: np.ndarray
     robot_collisions: np.ndarray
     obstacle_collisions: np.ndarray
     cubes_delivered: np.ndarray
@@ -59,11 +63,11 @@ class EvalResult:
     truncated: np.ndarray
     capped: np.ndarray
     wall_s: float = float("nan")
-    team_return: np.ndarray | None = None  # undiscounted sum of info["team_reward"]
+    ret: np.ndarray | None = None  # undiscounted sum of info["team_reward"]
 
     @property
     def n_episodes(self) -> int:
-        return int(self.time_cost_s.shape[0])
+        return int(self.time_cost.shape[0])
 
     def mean_std(self, metric: str) -> tuple[float, float]:
         """(mean, population std) of a per-episode metric over the episodes."""
@@ -83,14 +87,14 @@ class EvalResult:
             "wall_s": self.wall_s,
         }
         for name in (
-            "time_cost_s",
+            "time_cost",
             "robot_collisions",
             "obstacle_collisions",
             "cubes_delivered",
             "decisions",
-        ) + (("team_return",) if self.team_return is not None else ()):
+        ) + (("ret",) if self.ret is not None else ()):
             mean, std = self.mean_std(name)
-            out[name] = {"mean": mean, "std": std}
+            out["return" if name == "ret" else name] = {"mean": mean, "std": std}
         return out
 
 
@@ -105,16 +109,16 @@ def markdown_table(results: Sequence[EvalResult]) -> str:
     """One row per evaluation: mean ± std over its episodes, plus how the episodes ended."""
     header = (
         "| scenario | policy | episodes | time cost (s) | robot collisions | cubes delivered "
-        "| team return | decisions | all delivered | inactivity end |\n"
+        "| return | decisions | all delivered | inactivity end |\n"
         "|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in results:
         capped = f" ({int(r.capped.sum())} capped)" if r.capped.any() else ""
         rows.append(
-            f"| {r.scenario} | {r.policy} | {r.n_episodes} | {_fmt(r, 'time_cost_s', 1)} "
+            f"| {r.scenario} | {r.policy} | {r.n_episodes} | {_fmt(r, 'time_cost', 1)} "
             f"| {_fmt(r, 'robot_collisions', 1)} | {_fmt(r, 'cubes_delivered', 1)} / {r.n_cubes} "
-            f"| {_fmt(r, 'team_return', 1)} "
+            f"| {_fmt(r, 'ret', 1)} "
             f"| {_fmt(r, 'decisions', 0)} | {int(r.terminated.sum())}/{r.n_episodes} "
             f"| {int(r.truncated.sum())}/{r.n_episodes}{capped} |"
         )
@@ -232,7 +236,7 @@ def evaluate(
         scenario=scenario or getattr(env, "name", ""),
         policy=policy_name or getattr(policy, "__name__", "policy"),
         n_cubes=n_cubes_of(env, params),
-        time_cost_s=out["clock_seconds"].astype(np.float64),
+        time_cost=out["clock_seconds"].astype(np.float64),
         robot_collisions=out["robot_collisions"],
         obstacle_collisions=out["obstacle_collisions"],
         cubes_delivered=out["cubes_delivered"],
@@ -242,7 +246,7 @@ def evaluate(
         truncated=out["truncated"],
         capped=out["capped"],
         wall_s=wall,
-        team_return=out["team_return"].astype(np.float64),
+        ret=out["team_return"].astype(np.float64),
     )
 
 

@@ -44,10 +44,9 @@ class EvalMetrics:
     capped: jax.Array
 
     def as_dict(self) -> dict[str, jax.Array]:
-        """Field dict with ``ret`` named ``return`` and ``won`` also as ``win`` (for logs)."""
+        """Field dict with ``ret`` named ``return`` (for logs)."""
         d = {name: getattr(self, name) for name in FIELDS}
         d["return"] = d.pop("ret")
-        d["win"] = d["won"]
         return d
 
 

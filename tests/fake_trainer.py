@@ -143,7 +143,7 @@ class FakeTrainer:
             "robot_collisions": jnp.floor(noise * 4.0),
             "cubes_delivered": jnp.full((n_episodes,), 3.0),
             "return": -base - noise,
-            "win": noise > 0.5,
+            "won": noise > 0.5,
         }
 
 

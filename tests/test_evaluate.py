@@ -73,20 +73,20 @@ def test_reads_the_final_step_of_each_episode():
     res = evaluate.evaluate(env, _zero_policy, key, 7, policy_name="zero")
     keys = jax.random.split(key, 7)
     limits = np.array([int(env.reset(jax.random.split(k)[0], None)[1].limit) for k in keys])
-    np.testing.assert_allclose(res.time_cost_s, 0.25 * limits)
+    np.testing.assert_allclose(res.time_cost, 0.25 * limits)
     np.testing.assert_array_equal(res.decisions, 2 * limits)
     np.testing.assert_array_equal(res.cubes_delivered, limits // 2)
     np.testing.assert_array_equal(res.robot_collisions, limits // 3)
-    np.testing.assert_allclose(res.team_return, 0.5 * limits)  # summed over the episode's steps
+    np.testing.assert_allclose(res.ret, 0.5 * limits)  # summed over the episode's steps
     assert res.terminated.all() and not res.truncated.any() and not res.capped.any()
-    mean, std = res.mean_std("time_cost_s")
+    mean, std = res.mean_std("time_cost")
     assert mean == pytest.approx(0.25 * limits.mean()) and std == pytest.approx(0.25 * limits.std())
 
 
 def test_cap_flags_unfinished_episodes():
     res = evaluate.evaluate(_FakeEnv(), _zero_policy, jax.random.key(0), 4, max_macro_steps=2)
     assert res.capped.all() and not res.terminated.any()
-    np.testing.assert_allclose(res.time_cost_s, 0.5)
+    np.testing.assert_allclose(res.time_cost, 0.5)
 
 
 def test_markdown_table_and_summary():
@@ -98,7 +98,7 @@ def test_markdown_table_and_summary():
     assert len(lines) == 4 and lines[0].startswith("| scenario | policy |")
     assert "| s | p | 5 |" in lines[2] and "/ 10" in lines[2] and "5/5" in lines[2]
     summary = res.summary()
-    assert summary["episodes"] == 5 and set(summary["time_cost_s"]) == {"mean", "std"}
+    assert summary["episodes"] == 5 and set(summary["time_cost"]) == {"mean", "std"}
 
 
 def test_rejects_zero_episodes():
@@ -146,16 +146,16 @@ def test_real_env_smoke():
 
     env = gridworld.make("4R-SmallEmpty")
     res = evaluate.evaluate(env, policies.scripted_policy, jax.random.key(0), 2, max_macro_steps=40)
-    assert res.n_cubes == 10 and res.time_cost_s.shape == (2,)
+    assert res.n_cubes == 10 and res.time_cost.shape == (2,)
     # the scripted rescue team marks every cube within 40 macro-steps (33 and 38 decisions)
     assert res.terminated.all() and not (res.truncated | res.capped).any()
     np.testing.assert_array_equal(res.cubes_delivered, 10)
-    assert (res.time_cost_s > 0).all() and (res.decisions > 0).all()
+    assert (res.time_cost > 0).all() and (res.decisions > 0).all()
     # five macro-steps are too few: both episodes are capped, with their counters so far
     key = jax.random.key(0)
     short = evaluate.evaluate(env, policies.scripted_policy, key, 2, max_macro_steps=5)
     assert short.capped.all() and not (short.terminated | short.truncated).any()
-    assert (short.cubes_delivered < 10).all() and (short.time_cost_s < res.time_cost_s).all()
+    assert (short.cubes_delivered < 10).all() and (short.time_cost < res.time_cost).all()
 
 
 # ------------------------------------------------------------------ the trainer's evaluation

@@ -120,7 +120,7 @@ def _compare(scenario, episodes, seed):
 
 def _assert_beats(scripted, rand, min_fraction=0.7, time=True, cube_margin=2, time_ratio=0.6):
     s_cubes, r_cubes = scripted.mean_std("cubes_delivered")[0], rand.mean_std("cubes_delivered")[0]
-    s_time, r_time = scripted.mean_std("time_cost_s")[0], rand.mean_std("time_cost_s")[0]
+    s_time, r_time = scripted.mean_std("time_cost")[0], rand.mean_std("time_cost")[0]
     table = evaluate.markdown_table([scripted, rand])
     assert s_cubes >= r_cubes + cube_margin and s_cubes >= min_fraction * scripted.n_cubes, table
     if time:

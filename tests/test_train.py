@@ -632,7 +632,7 @@ def test_make_train_configuration_learns_the_task():
     cubes = np.asarray(learned.cubes_delivered).mean(axis=-1)
     time_cost = np.asarray(learned.time_cost).mean(axis=-1)
     cubes0 = np.asarray(untrained.cubes_delivered).mean(axis=-1)
-    rand_cubes, rand_time = float(np.mean(rand.cubes_delivered)), float(np.mean(rand.time_cost_s))
+    rand_cubes, rand_time = float(np.mean(rand.cubes_delivered)), float(np.mean(rand.time_cost))
     print(f"trained {cubes} in {time_cost} s; untrained {cubes0}; random {rand_cubes} {rand_time}")
     assert not _task_failures(cubes, time_cost, cubes0, rand_cubes, rand_time)
 

@@ -118,7 +118,19 @@ def load_config_file(path: Path) -> dict[str, Any]:
         data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
     except (ValueError, tomllib.TOMLDecodeError) as e:
         raise ConfigError(f"--config {str(path)!r}: cannot parse ({e})") from None
+    if isinstance(data, dict) and data.get("format") == FORMAT and "learner" in data:
+        data = run_options(data)  # a run directory's config.json: run it again
     return check_config_data(data, f"--config {str(path)!r}", ("set", "sweep"))
+
+
+def run_options(resolved: Mapping[str, Any]) -> dict[str, Any]:
+    """The options, ``set`` and ``sweep`` of a resolved configuration (a run's config.json),
+    which resolve to the same configuration again."""
+    out = {name: resolved[name] for name in OPTIONS if name in resolved}
+    out["set"] = dict(resolved.get("set", {}))
+    sweep = resolved.get("sweep", {})
+    out["sweep"] = {k: list(v) if not isinstance(v, str) else v for k, v in sweep.items()}
+    return out
 
 
 def check_config_data(data: Any, where: str, tables: Sequence[str]) -> dict[str, Any]:

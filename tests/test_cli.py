@@ -210,6 +210,31 @@ def test_sweep_and_config_file(tmp_path):
     assert len(final["pooled"]) == 2 and len(final["members"]) == 4
 
 
+def test_a_run_directorys_config_json_runs_the_same_configuration_again(fake_run, tmp_path):
+    """``--config RUN/config.json`` resolves to the stored run's configuration."""
+    from experiments import settings as st
+
+    root, _ = fake_run
+    stored = json.loads((root / "config.json").read_text())
+    data = st.load_config_file(root / "config.json")
+    cli = {name: None for name in st.OPTIONS} | {"set": {}, "sweep": {}}
+    again = st.resolve(cli, data, fake_trainer)
+    for key in ("learner", "train", "env", "settings", "seed_values", "set", *st.OPTIONS):
+        assert json.loads(json.dumps(again[key])) == stored[key], key
+    rerun = tmp_path / "again"
+    args = ["--config", str(root / "config.json"), "--out", str(rerun), "--no-progress"]
+    assert cli_main_quiet(args) == 0
+    assert json.loads((rerun / "config.json").read_text())["learner"] == stored["learner"]
+
+
+def cli_main_quiet(args: list[str]) -> int:
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        return cli.main(args, backend=fake_trainer)
+
+
 def test_example_configs_resolve():
     from experiments import settings as st
 

@@ -2,7 +2,7 @@
 
 Defaults (docs/algorithm.md §9) are those of the asynchronous multi-robot task; ``task="smac"`` in
 :func:`preset` gives the synchronous SMAC-like variant (GRU agents, Adam 1e-3, γ 0.99, clip 10,
-hard target every 200 updates). Every switch of docs/algorithm.md §8 is a field of
+hard target every 200 updates, TD(λ = 0.6) targets). Every switch of docs/algorithm.md §8 is a field of
 :class:`LearnerConfig`.
 
 A bad value raises ``ValueError`` naming the field, the value and the allowed range or choices.
@@ -317,6 +317,9 @@ def _smac_base() -> dict[str, Any]:
         "grad_clip": 10.0,
         "gamma": 0.99,
         "target_period": 200,
+        # PyMARL2's λ-returns (λ = td_lambda = 0.6); on 3m they raised Qrainbow's test win
+        # rate at 40k steps from 0.17 to 0.31 (4 seeds) and left QMIX's at 0.33-0.36
+        "multistep": "td_lambda",
     }
 
 

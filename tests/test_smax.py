@@ -209,7 +209,7 @@ def test_lambda_returns_match_hand_computed_values():
 def test_td_lambda_zero_is_the_one_step_loss_and_other_lambdas_differ(fake):
     """Every mixer: multistep='td_lambda' with λ = 0 gives the one-step loss; λ = 0.6 another."""
     for algo in ("qrainbow", "qmix", "vdn"):
-        tr = _fake_trainer(algo)
+        tr = _fake_trainer(algo, multistep="none")
         params = sequence.init_params(tr, jax.random.key(0))
         ep = _episodes(jax.random.key(9), end=T, terminal=False)
         one = _loss_and_grads(tr, params, ep)[0]

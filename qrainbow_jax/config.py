@@ -2,8 +2,8 @@
 
 Defaults (docs/algorithm.md §9) are those of the asynchronous multi-robot task; ``task="smac"`` in
 :func:`preset` gives the synchronous SMAC-like variant (GRU agents, Adam 1e-3, γ 0.99, clip 10,
-hard target every 200 updates, TD(λ = 0.6) targets). Every switch of docs/algorithm.md §8 is a field of
-:class:`LearnerConfig`.
+hard target every 200 updates, TD(λ = 0.6) targets). Every switch of docs/algorithm.md §8 is a
+field of :class:`LearnerConfig`.
 
 A bad value raises ``ValueError`` naming the field, the value and the allowed range or choices.
 """

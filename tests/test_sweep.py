@@ -2,7 +2,8 @@
 sharing a study, and a worker killed with SIGKILL and started again.
 
 Training runs on the test double ``tests/fake_trainer.py`` (in-process, or in worker processes
-through ``tests/sweep_worker.py``); the real trainer's halting is checked in test_train.py.
+through ``tests/sweep_worker.py``: those tests are ``slow``, to keep the default run within its
+budget); the real trainer's halting is checked in test_train.py.
 """
 
 from __future__ import annotations
@@ -259,7 +260,8 @@ def _worker(space: Path, out: Path, storage: str, *flags: str) -> subprocess.Pop
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
 
 
-@pytest.mark.parametrize("kind", ["journal", pytest.param("sqlite", marks=pytest.mark.slow)])
+@pytest.mark.slow  # worker processes (about 25 s each case): make test-slow
+@pytest.mark.parametrize("kind", ["journal", "sqlite"])
 def test_two_workers_share_a_study_and_run_no_trial_twice(tmp_path, kind):
     space, out = _space_file(tmp_path), tmp_path / "study"
     storage = str(tmp_path / "j.log") if kind == "journal" else f"sqlite:///{tmp_path}/s.db"
@@ -273,6 +275,7 @@ def test_two_workers_share_a_study_and_run_no_trial_twice(tmp_path, kind):
     assert len({r["worker"] for r in rows}) == 2  # both took trials
 
 
+@pytest.mark.slow  # two worker processes one after the other: make test-slow
 def test_a_killed_worker_restarted_under_its_name_continues_the_study(tmp_path):
     space, out = _space_file(tmp_path, steps=2000), tmp_path / "study"
     storage = str(tmp_path / "j.log")

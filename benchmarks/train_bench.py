@@ -44,9 +44,9 @@ def bench_config(
     """The ``make train`` configuration (TrainConfig) with an optional replay capacity and
     update schedule (``TrainConfig.updates_per_iteration``)."""
     from qrainbow_jax.config import preset
-    from qrainbow_jax.train import TrainConfig, default_learner_overrides
+    from qrainbow_jax.train import TrainConfig
 
-    overrides = default_learner_overrides()
+    overrides = {}
     if capacity is not None:
         overrides["replay__capacity"] = capacity
     return TrainConfig(

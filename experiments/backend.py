@@ -39,8 +39,8 @@ TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(qt.TrainConfig) if f.nam
 
 
 def base_learner(algo: str) -> qc.LearnerConfig:
-    """``preset(algo)`` with the trainer's default learner overrides."""
-    return qc.preset(algo, **qt.default_learner_overrides(algo))
+    """The robot task's ``preset(algo)``: every value it runs with unless a run sets another."""
+    return qc.preset(algo)
 
 
 def make_train(learner: qc.LearnerConfig, fields: dict[str, Any]) -> qt.TrainConfig:

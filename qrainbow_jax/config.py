@@ -40,6 +40,27 @@ REMOVED_FIELDS = {
 # Values renamed when their alias was removed (stored configurations are read with these).
 RENAMED_VALUES = {"forward_conv": {"auto": "xla"}}
 
+# The reference discounts once per robot macro-action by 0.85 (its DQN target on each robot's own
+# transition). A robot's macro-action on 4L-SmallEmpty lasts 4.9 primitive steps on average
+# (``python -m scripts.macro_durations``), so the per-primitive-step γ of the team learner is
+# 0.85 ** (1 / 4.9) = 0.967: the same discount per macro-action, not per joint record.
+REFERENCE_GAMMA_PER_MACRO_ACTION = 0.85
+MEAN_ROBOT_MACRO_ACTION_STEPS = 4.9
+
+
+def robot_gamma(discount_mode: str) -> float:
+    """The γ that discounts one robot macro-action by the reference's 0.85 in ``discount_mode``.
+
+    ``"per_decision"`` (one discount per transition of a robot's own macro-action, as ``iql_sim``
+    learns): 0.85. ``"duration"`` (γ per primitive step, raised to each record's length): 0.967.
+    """
+    if discount_mode == "per_decision":
+        return REFERENCE_GAMMA_PER_MACRO_ACTION
+    if discount_mode == "duration":
+        per_step = REFERENCE_GAMMA_PER_MACRO_ACTION ** (1.0 / MEAN_ROBOT_MACRO_ACTION_STEPS)
+        return round(per_step, 3)
+    raise ValueError(f"discount_mode={discount_mode!r} is not one of {list(DISCOUNT_MODES)}")
+
 
 def _choice(cls: str, field: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
@@ -216,14 +237,17 @@ class LearnerConfig:
     # loss and optimiser
     loss: str = "mse"
     huber_delta: float = 1.0
-    grad_clip: float = 100.0
-    optimiser: str = "sgd"
-    lr: float = 0.01
-    momentum: float = 0.9
-    weight_decay: float = 1e-4
-    adam_eps: float = 1e-8
-    gamma: float = 0.98
-    target_period: int = 1000
+    # Adam with Rainbow's eps and PyMARL2's clip (the reference's SGD is the iql_sim preset's)
+    grad_clip: float = 10.0
+    optimiser: str = "adam"
+    lr: float = 5e-4
+    momentum: float = 0.0
+    weight_decay: float = 0.0
+    adam_eps: float = 1.5e-4
+    # 0.85 per robot macro-action, per primitive step (robot_gamma("duration"))
+    gamma: float = 0.967
+    # in updates: 250 = the reference's 1000 robot decisions at one update per 4 decisions
+    target_period: int = 250
     tau: float = 1.0
     # convolutions of the passes that take no gradient (next-state argmax, target network,
     # acting and evaluation in the trainer):
@@ -312,6 +336,7 @@ def _smac_base() -> dict[str, Any]:
         "bootstrap_on_truncation": True,
         "optimiser": "adam",
         "lr": 1e-3,
+        "adam_eps": 1e-8,
         "momentum": 0.0,
         "weight_decay": 0.0,
         "grad_clip": 10.0,
@@ -332,6 +357,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "vdn": {"mixer.kind": "vdn", "dueling": False, "replay.per": False},
     "iql": {"mixer.kind": "none", "dueling": False, "replay.per": False},
     # the paper's robot baseline: independent double DQN with the Spatial Intention Maps settings
+    # (SGD, Huber loss, 0.85 per decision, the target copied every 1000 decisions = 250 updates)
     "iql_sim": {
         "mixer.kind": "none",
         "dueling": False,
@@ -343,8 +369,8 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "loss": "huber",
         "grad_clip": 100.0,
         "discount_mode": "per_decision",
-        "gamma": 0.85,
-        "target_period": 1000,
+        "gamma": REFERENCE_GAMMA_PER_MACRO_ACTION,
+        "target_period": 250,
         "iql_reward": "agent",
         "iql_transitions": "own",
     },

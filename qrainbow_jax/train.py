@@ -240,56 +240,11 @@ class TrainConfig:
         return rollout.Storage(self.storage_dtype, self.storage_scale)
 
 
-# The reference discounts once per robot macro-action by 0.85 (its DQN target on each robot's own
-# transition). A robot's macro-action on 4L-SmallEmpty lasts 4.9 primitive steps on average
-# (``python -m scripts.macro_durations``), so the per-primitive-step γ of the team learner is
-# 0.85 ** (1 / 4.9) = 0.967: the same discount per macro-action, not per joint record.
-REFERENCE_GAMMA_PER_MACRO_ACTION = 0.85
-MEAN_ROBOT_MACRO_ACTION_STEPS = 4.9
-
-
-def robot_gamma(discount_mode: str) -> float:
-    """The γ that discounts one robot macro-action by the reference's 0.85 in ``discount_mode``.
-
-    ``"per_decision"`` (one discount per transition of a robot's own macro-action, as ``iql_sim``
-    learns): 0.85. ``"duration"`` (γ per primitive step, raised to each record's length): 0.967.
-    """
-    if discount_mode == "per_decision":
-        return REFERENCE_GAMMA_PER_MACRO_ACTION
-    if discount_mode == "duration":
-        per_step = REFERENCE_GAMMA_PER_MACRO_ACTION ** (1.0 / MEAN_ROBOT_MACRO_ACTION_STEPS)
-        return round(per_step, 3)
-    raise ValueError(f"discount_mode={discount_mode!r} is not one of ['duration', 'per_decision']")
-
-
-def default_learner_overrides(algo: str = "qrainbow") -> dict[str, Any]:
-    """Learner overrides of the ``make train`` configuration (on top of ``preset(algo)``).
-
-    Adam (docs/algorithm.md §9.2) instead of the reference SGD, global-norm
-    clip 10, and the hard target update every 250 updates = 1000 robot decisions at
-    ``train_freq=4`` (the reference period, which the learner counts in updates). γ is
-    :func:`robot_gamma` of the preset's discount mode: 0.85 per robot macro-action either way.
-    """
-    from qrainbow_jax.config import preset
-
-    return {
-        "gamma": robot_gamma(preset(algo).discount_mode),
-        "optimiser": "adam",
-        "lr": 5e-4,
-        "adam_eps": 1.5e-4,
-        "momentum": 0.0,
-        "weight_decay": 0.0,
-        "grad_clip": 10.0,
-        "target_period": 250,
-    }
-
-
 def make_train_config(algo: str = "qrainbow", **train_overrides: Any) -> TrainConfig:
-    """The ``make train`` configuration: ``preset(algo)`` + :func:`default_learner_overrides`."""
+    """The ``make train`` configuration of ``algo``: ``preset(algo)`` and TrainConfig's defaults."""
     from qrainbow_jax.config import preset
 
-    learner = preset(algo, **default_learner_overrides(algo))
-    return TrainConfig(learner=learner, **train_overrides)
+    return TrainConfig(learner=preset(algo), **train_overrides)
 
 
 @struct.dataclass

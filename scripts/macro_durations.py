@@ -5,7 +5,7 @@ environment with the random and the scripted policy and prints two distributions
 transition's duration (primitive steps until some robot's macro-action ends, ``info["duration"]``)
 and a robot's own macro-action duration (primitive steps from one of its decisions to its next).
 The reference discounts once per robot macro-action by 0.85, so the team learner's per-primitive-
-step γ (:func:`qrainbow_jax.train.robot_gamma`) should give ``γ ** macro-action ≈ 0.85``; the last
+step γ (:func:`qrainbow_jax.config.robot_gamma`) should give ``γ ** macro-action ≈ 0.85``; the last
 column prints that value for the default configuration.
 
 A second table measures the held self-terms of the team target: in a record's bootstrap a robot

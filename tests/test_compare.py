@@ -93,7 +93,8 @@ def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_p
             assert s["ci95"][0] <= s["mean"] <= s["ci95"][1]
             assert s["mean"] == pytest.approx(np.mean(r[m]))
     assert result["algos"]["qrainbow"]["config"]["learner"]["gamma"] == pytest.approx(0.967)
-    assert result["algos"]["iql_sim"]["config"]["learner"]["gamma"] == pytest.approx(0.85)
+    sim = result["algos"]["iql_sim"]["config"]["learner"]
+    assert (sim["gamma"], sim["optimiser"], sim["lr"], sim["grad_clip"]) == (0.85, "sgd", 0.01, 100)
     assert set(result["baselines"]) == {"random", "scripted"}
     assert result["paper"]["qrainbow"]["collisions"] == [12.10, 2.02]
     md = out.with_suffix(".md").read_text()

@@ -11,6 +11,7 @@ from qrainbow_jax.config import (
     NetworkConfig,
     ReplayConfig,
     preset,
+    robot_gamma,
     upgrade_stored,
     with_overrides,
     with_values,
@@ -26,8 +27,10 @@ def test_defaults_are_qrainbow_robot():
     assert cfg.mixer.attend_reg_coef == 0.01 and cfg.mixer.head_init == "sum"
     assert (cfg.replay.alpha, cfg.replay.beta0, cfg.replay.eps) == (0.5, 0.4, 1e-6)
     assert cfg.replay.batch_size == 32 and cfg.replay.capacity == 10_000
-    assert (cfg.optimiser, cfg.lr, cfg.momentum, cfg.weight_decay) == ("sgd", 0.01, 0.9, 1e-4)
-    assert cfg.tau == 1.0 and cfg.target_period == 1000 and cfg.forward_conv == "xla"
+    assert (cfg.optimiser, cfg.lr, cfg.adam_eps, cfg.grad_clip) == ("adam", 5e-4, 1.5e-4, 10.0)
+    assert (cfg.momentum, cfg.weight_decay) == (0.0, 0.0)
+    assert cfg.gamma == robot_gamma("duration") == 0.967
+    assert cfg.tau == 1.0 and cfg.target_period == 250 and cfg.forward_conv == "xla"
     assert not cfg.bootstrap_on_truncation and cfg.loss == "mse"
     assert cfg.multistep == "none" and cfg.distributional == "off" and not cfg.noisy
 
@@ -87,9 +90,10 @@ def test_presets():
         "per_decision",
         0.85,
     )
-    assert (sim.iql_reward, sim.iql_transitions) == ("agent", "own")
+    assert (sim.iql_reward, sim.iql_transitions, sim.target_period) == ("agent", "own", 250)
     smac = preset("qrainbow", task="smac")
     assert not smac.async_macro and smac.optimiser == "adam" and smac.lr == 1e-3
+    assert smac.adam_eps == 1e-8 and smac.target_period == 200
     assert smac.gamma == 0.99 and smac.grad_clip == 10.0 and smac.network.agent == "gru"
     assert smac.bootstrap_on_truncation and smac.replay.batch_size == 128
     assert smac.mixer.head_init == "plain"

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qrainbow_jax.train import REFERENCE_GAMMA_PER_MACRO_ACTION, make_train_config, robot_gamma
+from qrainbow_jax.config import REFERENCE_GAMMA_PER_MACRO_ACTION, robot_gamma
+from qrainbow_jax.train import make_train_config
 from scripts import macro_durations as md
 
 

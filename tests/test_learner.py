@@ -481,6 +481,7 @@ def test_huber_and_grad_clip():
         "qrainbow",
         mixer__kind="vdn",
         loss="huber",
+        optimiser="sgd",
         momentum=0.0,
         weight_decay=0.0,
         grad_clip=1e-3,

@@ -87,7 +87,7 @@ scripted: $(STAMP)
 	$(PY) -m experiments.evaluate_scripted --scenario 4L-SmallEmpty --episodes 20
 
 smac-quick: $(STAMP)
-	$(PY) -m experiments.smac_curves --quick --out runs/smax_quick
+	$(PY) -m experiments.smac_curves --quick --runs runs/smax_quick --out runs/smax_quick
 
 smac-curves: $(STAMP)
 	$(PY) -m experiments.smac_curves

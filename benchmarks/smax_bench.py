@@ -38,26 +38,22 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=3000, help="timed env steps per seed")
     p.add_argument("--envs", type=int, default=8)
     p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--time-buckets", type=int, default=4, help="as in experiments.smac_curves")
+    p.add_argument("--time-buckets", type=int, default=4, help="as train.time_buckets")
     p.add_argument("--breakdown", action="store_true")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/smax_bench.json"))
     return p.parse_args(argv)
 
 
 def _trainer(args, map_name: str, algo: str):
-    from experiments.smac_curves import build
+    """The episode loop of ``experiments.train --scenario smax:MAP`` with this bench's sizes."""
+    from experiments import smax_backend as sb
+    from qrainbow_jax.config import with_values
 
-    ns = argparse.Namespace(
-        agent="gru",
-        batch=args.batch,
-        target_episodes=200,
-        envs=args.envs,
-        buffer=5000,
-        steps=10 * args.steps,
-        eps_anneal=None,
-        time_buckets=args.time_buckets,
-    )
-    return build(ns, map_name, algo)
+    learner = with_values(sb.base_learner(algo), {"replay.batch_size": args.batch})
+    fields = {"total_decisions": 10 * args.steps, "n_envs": args.envs}
+    train = sb.make_train(learner, {**fields, "time_buckets": args.time_buckets})
+    env, _ = sb.make_env(f"smax:{map_name}", {})
+    return sb.build_trainer(env, None, learner, train).seq
 
 
 def bench_loop(args, trainer, n_seeds: int) -> dict:
@@ -135,9 +131,9 @@ def bench_breakdown(args, trainer) -> dict:
 
 def main(argv=None) -> dict:
     args = _args(argv)
-    from experiments.smac_curves import setup_jax
+    from experiments.train import enable_compilation_cache
 
-    setup_jax()
+    enable_compilation_cache()
     results = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
     results.update(
         reference={"jaxmarl_qmix_3s5z_hidden64_per_seed": JAXMARL_QMIX_3S5Z},

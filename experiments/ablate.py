@@ -1,14 +1,20 @@
-"""Ablations of Qrainbow's parts on one grid-world scenario, seeds vmapped, robust statistics.
+"""Ablations of Qrainbow's parts on one scenario, seeds vmapped, robust statistics.
 
     python -m experiments.ablate --task 4R-SmallEmpty --seeds 5 --steps 24000
+    python -m experiments.ablate --task smax:3m --seeds 5 --steps 100000
 
-Every variant is a named set of ``--set`` overrides on the ``qrainbow`` preset
-(:data:`VARIANTS`): the full method, each Rainbow part removed in turn, all three removed
-(Qatten), each unused Rainbow part added in turn, synchronous targets, and VDN or QMIX in place
-of Qatten. Each variant's seeds train in one program (``python -m experiments.train``) in
-``RUNS/<variant>/``; a run directory that is there is resumed, or read once it has finished, so
-an interrupted ablation continues where it stopped. Variants change static switches (network
-heads, replay, target windows), so each is its own compiled program.
+The task is any scenario the training CLI accepts (a grid-world scenario or ``smax:<map>``);
+its metrics are those of :mod:`experiments.tasks` (cubes, time cost, collisions and return on
+the grid world; test win rate and return on SMAX). Every variant is a named set of ``--set``
+overrides on the ``qrainbow`` preset (:data:`GRID_VARIANTS`, :data:`SMAX_VARIANTS`): the full
+method, each Rainbow part removed in turn, all three removed (Qatten), VDN or QMIX in place of
+Qatten; on the grid world also each unused Rainbow part added in turn and synchronous targets;
+on SMAX one-step targets in place of the preset's λ-returns (the episode learner has no
+distributional or noisy heads and no n-step windows). Each variant's seeds train in one
+program (``python -m experiments.train``) in ``RUNS/<variant>/``; a run directory that is
+there is resumed, or read once it has finished, so an interrupted ablation continues where it
+stopped. Variants change static switches (network heads, replay, target windows), so each is
+its own compiled program.
 
 After every variant ``OUT.{json,md,png}`` is (re)written (OUT defaults to
 ``benchmarks/results/ablation_<task>``):
@@ -19,14 +25,14 @@ After every variant ``OUT.{json,md,png}`` is (re)written (OUT defaults to
   evaluation's episodes; the interquartile mean (IQM, the mean of the middle 50% of seeds, as
   ``scipy.stats.trim_mean(x, 0.25)``) and the mean, each with a 95% percentile-bootstrap
   interval over seeds; the probability of improvement over the full Qrainbow, P(X > Y) for
-  cubes and return and P(X < Y) for time cost and collisions (ties count one half), with a 95%
-  bootstrap interval resampling both variants' seeds. With one task the stratified bootstrap of
-  Agarwal et al. (2021) is the plain bootstrap over seeds. The ``rliable`` package installs but
-  does not import with this project's pinned stack (its ``arch`` dependency fails on pandas 3),
-  so the same statistics are computed with ``scipy.stats.bootstrap``.
+  cubes, win rate and return and P(X < Y) for time cost and collisions (ties count one half),
+  with a 95% bootstrap interval resampling both variants' seeds. With one task the stratified
+  bootstrap of Agarwal et al. (2021) is the plain bootstrap over seeds. The ``rliable`` package
+  installs but does not import with this project's pinned stack (its ``arch`` dependency fails
+  on pandas 3), so the same statistics are computed with ``scipy.stats.bootstrap``.
 - Markdown: one table per metric, a row per variant.
 - PNG: an interval plot, a row per variant: the IQM and its interval per metric, and the
-  probability of improvement on cubes delivered.
+  probability of improvement on the task's first metric (cubes delivered, win rate).
 
 Exit codes: 0 done, 2 bad options (nothing written), else the training run's code.
 """
@@ -43,29 +49,40 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
-from experiments import compare
+from experiments import compare, tasks
 from experiments import run_dir as rdir
 from experiments import settings as st
 
 EXIT_BAD_OPTIONS = 2
 BASE_PRESET = "qrainbow"
 FULL = "qrainbow"
-VARIANTS: dict[str, tuple[str, ...]] = {
+_REMOVED = {
     FULL: (),
     "no_double_q": ("double_q=false",),
     "no_dueling": ("dueling=false",),
     "no_per": ("replay.per=false",),
     "qatten": ("double_q=false", "dueling=false", "replay.per=false"),
+}
+_MIXERS = {"vdn_mixer": ("mixer.kind=vdn",), "qmix_mixer": ("mixer.kind=qmix",)}
+GRID_VARIANTS: dict[str, tuple[str, ...]] = {
+    **_REMOVED,
     "plus_nstep": ("multistep=nstep", "n_steps=3"),
     "plus_quantiles": ("distributional=qr",),
     "plus_noisy": ("noisy=true",),
     "synchronous_targets": ("async_macro=false",),
-    "vdn_mixer": ("mixer.kind=vdn",),
-    "qmix_mixer": ("mixer.kind=qmix",),
+    **_MIXERS,
 }
-METRICS = tuple(compare.METRICS)  # cubes, time_cost, collisions, return
-HIGHER_IS_BETTER = {"cubes": True, "time_cost": False, "collisions": False, "return": True}
+SMAX_VARIANTS: dict[str, tuple[str, ...]] = {
+    **_REMOVED,
+    "one_step_targets": ("multistep=none",),
+    **_MIXERS,
+}
 RESAMPLES = 10_000
+
+
+def variants_for(task: str) -> dict[str, tuple[str, ...]]:
+    """The ablation variants of ``task`` (a grid-world scenario or ``smax:<map>``)."""
+    return SMAX_VARIANTS if tasks.report_for(task) is tasks.SMAX else GRID_VARIANTS
 
 
 class AblateError(ValueError):
@@ -76,19 +93,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.ablate",
         description="Train every ablation variant of Qrainbow (seeds vmapped per variant) on one "
-        "grid-world scenario and compare their final greedy evaluations: mean and IQM with 95%% "
+        "scenario and compare their final greedy evaluations: mean and IQM with 95%% "
         "bootstrap CIs, probability of improvement over the full method. Resumable.",
     )
-    p.add_argument("--task", default="4R-SmallEmpty", help="grid-world scenario (%(default)s)")
+    p.add_argument(
+        "--task", default="4R-SmallEmpty", help="a grid-world scenario or smax:<map> (%(default)s)"
+    )
     p.add_argument("--seeds", type=int, default=5, help="seeds per variant (default: 5)")
     p.add_argument("--seed", type=int, default=0, help="first seed value (default: 0)")
-    p.add_argument("--steps", type=int, default=24_000, help="robot decisions per seed")
-    p.add_argument("--eval-episodes", type=int, default=20, help="final greedy episodes per seed")
+    p.add_argument(
+        "--steps", type=int, default=24_000, help="robot decisions (SMAX: env steps) per seed"
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help="final greedy episodes per seed (default: 20; 32 on SMAX)",
+    )
     p.add_argument("--chunk", type=int, default=None, help="iterations per compiled chunk")
     p.add_argument(
         "--variants",
-        default=",".join(VARIANTS),
-        help=f"comma-separated, from {list(VARIANTS)} (default: all; {FULL} always runs)",
+        default=None,
+        help=f"comma-separated, from {list(GRID_VARIANTS)} on the grid world or "
+        f"{list(SMAX_VARIANTS)} on SMAX (default: all of the task's; {FULL} always runs)",
     )
     p.add_argument("--runs", type=Path, default=None, help="default runs/ablate_<task>_<steps>")
     p.add_argument(
@@ -150,12 +177,14 @@ def summarise(values: Sequence[float], full: Sequence[float], higher: bool) -> d
 # runs
 
 
-def _parse_variants(text: str) -> list[str]:
+def _parse_variants(text: str, task: str) -> list[str]:
+    variants = variants_for(task)
     names = [v.strip() for v in text.split(",") if v.strip()]
-    bad = [v for v in names if v not in VARIANTS]
+    bad = [v for v in names if v not in variants]
     if bad or not names:
         raise AblateError(
-            f"--variants {text!r}: unknown {bad or 'empty list'}; allowed: {list(VARIANTS)}"
+            f"--variants {text!r}: unknown {bad or 'empty list'} on {task}; allowed: "
+            f"{list(variants)}"
         )
     if len(set(names)) != len(names):
         raise AblateError(f"--variants {text!r} names a variant twice")
@@ -170,6 +199,7 @@ def _as_compare_args(args: argparse.Namespace) -> argparse.Namespace:
         seed=args.seed,
         steps=args.steps,
         eval_episodes=args.eval_episodes,
+        eval_every=0,
         chunk=args.chunk,
     )
 
@@ -184,10 +214,10 @@ def _check_variant_dir(root: Path, args: argparse.Namespace, name: str) -> None:
     except compare.CompareError as e:
         raise AblateError(str(e)) from None
     stored = rdir.RunDir(root).read_config().get("set", {})
-    if stored != _stored_sets(VARIANTS[name]):
+    if stored != _stored_sets(variants_for(args.task)[name]):
         raise AblateError(
             f"{root} was trained with --set {stored}, not variant {name!r}'s "
-            f"{_stored_sets(VARIANTS[name])}; choose another --runs"
+            f"{_stored_sets(variants_for(args.task)[name])}; choose another --runs"
         )
 
 
@@ -203,7 +233,9 @@ def run_variant(args: argparse.Namespace, name: str, root: Path) -> int:
         print(f"{name}: resuming {root}", file=sys.stderr)
         return train.main(["--resume", str(root)])
     print(f"{name}: training in {root}", file=sys.stderr)
-    return train.main(compare.train_argv(_as_compare_args(args), BASE_PRESET, VARIANTS[name], root))
+    return train.main(
+        compare.train_argv(_as_compare_args(args), BASE_PRESET, variants_for(args.task)[name], root)
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -211,8 +243,11 @@ def run_variant(args: argparse.Namespace, name: str, root: Path) -> int:
 
 
 def results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str, Any]:
-    per = {name: compare.algo_result(root) for name, root in roots.items()}
+    task = tasks.report_for(args.task)
+    grid = compare.curve_grid(args.steps)
+    per = {name: compare.algo_result(root, grid, task) for name, root in roots.items()}
     full = per[FULL]
+    better = task.higher_is_better
     out: dict[str, Any] = {
         "task": args.task,
         "decisions": args.steps,
@@ -224,25 +259,29 @@ def results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str, Any]:
     }
     for name, r in per.items():
         out["variants"][name] = {
-            "sets": list(VARIANTS[name]),
+            "sets": list(variants_for(args.task)[name]),
             "seeds": r["seeds"],
-            **{m: r[m] for m in METRICS},
-            "summary": {m: summarise(r[m], full[m], HIGHER_IS_BETTER[m]) for m in METRICS},
+            **{m: r[m] for m in task.metrics},
+            "summary": {m: summarise(r[m], full[m], better[m]) for m in task.metrics},
         }
     return out
 
 
 def markdown(res: dict[str, Any]) -> str:
+    task = tasks.report_for(res["task"])
+    unit = "env steps" if task is tasks.SMAX else "robot decisions"
+    higher = [task.labels[m] for m, up in task.higher_is_better.items() if up]
+    lower = [task.labels[m] for m, up in task.higher_is_better.items() if not up]
+    rule = f"higher {' and '.join(higher)}" + (f", lower {' and '.join(lower)}" if lower else "")
     lines = [
-        f"### Ablations on {res['task']}, {res['decisions']} robot decisions per seed",
+        f"### Ablations on {res['task']}, {res['decisions']} {unit} per seed",
         "",
         f"Final greedy evaluation, {res['episodes']} episodes per seed. IQM and mean over seeds "
-        "[95% bootstrap CI]; P(improvement) over the full Qrainbow [95% CI] "
-        "(higher cubes and return, lower time cost and collisions count as better).",
+        f"[95% bootstrap CI]; P(improvement) over the full Qrainbow [95% CI] ({rule} count as "
+        "better).",
     ]
-    labels = {"cubes": "cubes delivered", "time_cost": "time cost (s)"}
-    for m in METRICS:
-        lines += ["", f"**{labels.get(m, m)}**", ""]
+    for m in task.metrics:
+        lines += ["", f"**{task.labels[m]}**", ""]
         lines += ["| variant | seeds | IQM | mean | P(improvement) |", "|---|---|---|---|---|"]
         for name, v in res["variants"].items():
             s = v["summary"][m]
@@ -262,9 +301,11 @@ def plot(res: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
+    task = tasks.report_for(res["task"])
     names = list(res["variants"])
-    panels = [(m, "iqm", f"{m} (IQM)") for m in ("cubes", "time_cost", "collisions")]
-    panels.append(("cubes", "p_improvement", "P(improvement), cubes"))
+    first = next(iter(task.metrics))
+    panels = [(m, "iqm", f"{task.labels[m]} (IQM)") for m in list(task.metrics)[:3]]
+    panels.append((first, "p_improvement", f"P(improvement), {task.labels[first]}"))
     fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 0.45 * len(names) + 1.4))
     y = np.arange(len(names))[::-1]
     for ax, (m, stat, title) in zip(axes, panels, strict=True):
@@ -297,15 +338,12 @@ def write_results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str,
 
 
 def _validate(args: argparse.Namespace) -> tuple[list[str], Path]:
-    from gridworld import parse_scenario
-
     try:
-        parse_scenario(args.task)
+        tasks.check_scenario(args.task)
     except ValueError as e:
-        raise AblateError(
-            f"--task: {e} (ablations run on grid-world scenarios; SMAX maps are not supported "
-            "by this command yet)"
-        ) from None
+        raise AblateError(f"--task: {e}") from None
+    if args.eval_episodes is None:
+        args.eval_episodes = tasks.report_for(args.task).eval_episodes
     problem = st.below_minimum(
         (
             ("--seeds", args.seeds, 2),
@@ -317,7 +355,7 @@ def _validate(args: argparse.Namespace) -> tuple[list[str], Path]:
     )
     if problem:
         raise AblateError(problem)
-    names = _parse_variants(args.variants)
+    names = _parse_variants(args.variants or ",".join(variants_for(args.task)), args.task)
     runs = args.runs or Path("runs") / f"ablate_{args.task}_{args.steps}"
     args.out = args.out or Path("benchmarks/results") / f"ablation_{args.task}"
     for name in names:

@@ -1,10 +1,16 @@
-"""Compare algorithms on one grid-world scenario at one budget, seeds vmapped, with CIs.
+"""Compare algorithms on one scenario at one budget, seeds vmapped, with CIs.
 
     python -m experiments.compare --scenario 4L-SmallEmpty --algos qrainbow,iql_sim --seeds 5 \\
         --steps 160000
+    python -m experiments.compare --scenario smax:3m --algos qrainbow,qatten,qmix --seeds 5 \\
+        --steps 200000 --out benchmarks/results/smax_3m
 
-Each algorithm's seeds train in one program (``python -m experiments.train`` with
-``--eval-every 0``) in ``RUNS/<algo>/``; a run directory that is already there is resumed from its
+The scenario is any that ``python -m experiments.train`` accepts; what the tables and curves
+hold is the task's :class:`experiments.tasks.TaskReport` (grid world: cubes, time cost,
+collisions and return, training-episode curves, random and scripted baselines, Tables III/IV;
+SMAX: test win rate and return, test win-rate curves from periodic greedy evaluations,
+Table II). Each algorithm's seeds train in one program (``python -m experiments.train``) in
+``RUNS/<algo>/``; a run directory that is already there is resumed from its
 last checkpoint, or read if it has finished, so an interrupted comparison continues where it
 stopped. After every algorithm the results are (re)written to ``OUT.{json,md,png}``. An
 algorithm already in ``OUT.json`` but not in ``--algos`` is kept when its scenario, budget,
@@ -12,13 +18,13 @@ evaluation episodes and resolved configuration are those the present code would 
 comparison can be built one algorithm per session (``--algos qrainbow`` today, ``--algos
 iql_sim`` tomorrow, same ``--out``); a stale one is dropped with a message. The files:
 
-- JSON ``{"scenario", "decisions", "episodes", "algos": {ALGO: {"seeds", "cubes", "time_cost",
-  "collisions", "return", "summary", "config", "curves"}}, "baselines", "paper"}``: per seed
+- JSON ``{"scenario", "task", "decisions", "episodes", "algos": {ALGO: {"seeds", METRIC: [...],
+  "summary", "config", "curves"}}, "baselines", "paper"}``: per seed
   the mean over the final evaluation's greedy episodes; ``summary[metric]`` the mean over seeds
   with a 95% percentile-bootstrap interval over seeds; ``curves`` the per-seed training curves on
   the plot's decision grid (``{"decisions": [G], METRIC: [S][G]}``, null outside a seed's range);
-- Markdown: the table, beside the random and scripted policies and the paper's Tables III/IV;
-- PNG: training-episode cubes and collisions against decisions, mean over seeds and a 95%
+- Markdown: the table, beside the baselines and the paper's figures;
+- PNG: the task's curves against decisions (env steps on SMAX), mean over seeds and a 95%
   bootstrap band per algorithm.
 
 Exit codes: 0 done, 2 bad options (nothing written), else the training run's code.
@@ -35,20 +41,13 @@ from typing import Any
 
 import numpy as np
 
-from experiments import paper, stats
 from experiments import run_dir as rdir
 from experiments import settings as st
+from experiments import stats, tasks
+from experiments.tasks import TaskReport
 from qrainbow_jax.config import upgrade_stored
 
 EXIT_BAD_OPTIONS = 2
-# canonical name here -> name in final_eval.json
-METRICS = {
-    "cubes": "cubes_delivered",
-    "time_cost": "time_cost",
-    "collisions": "robot_collisions",
-    "return": "return",
-}
-CURVE_METRICS = {"cubes": "cubes delivered", "collisions": "robot collisions"}
 BOOTSTRAP_RESAMPLES = 10_000
 # the run-directory config sections a result records, and compares before keeping a stored one
 CONFIG_KEYS = ("learner", "train", "env", "set")
@@ -59,9 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m experiments.compare",
         description="Train each algorithm's seeds in one program on one scenario and compare "
         "their final greedy evaluations (mean and 95%% bootstrap CI over seeds), beside the "
-        "random and scripted policies and the paper's tables. Resumable.",
+        "baselines and the paper's tables. Resumable.",
     )
-    p.add_argument("--scenario", default="4L-SmallEmpty", help="grid-world scenario")
+    p.add_argument(
+        "--scenario",
+        default="4L-SmallEmpty",
+        help="a grid-world scenario or smax:<map> (default: %(default)s)",
+    )
     p.add_argument(
         "--algos", default="qrainbow,iql_sim", help="comma-separated presets (default: %(default)s)"
     )
@@ -71,7 +74,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--steps", type=int, default=160_000, help="robot decisions per seed (default: 160000)"
     )
     p.add_argument(
-        "--eval-episodes", type=int, default=20, help="final greedy episodes per seed (default: 20)"
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help="greedy episodes per evaluation and seed (default: 20; 32 on SMAX)",
+    )
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=None,
+        help="evaluate every N chunks during training (default: 0, the final evaluation only, "
+        "on the grid world, whose curves are the training episodes'; 2 on SMAX, whose curves "
+        "are the test win rates)",
     )
     p.add_argument(
         "--chunk", type=int, default=None, help="iterations per compiled chunk (train's default)"
@@ -102,13 +116,16 @@ class CompareError(ValueError):
     """A bad option; the message names the value and the allowed ones."""
 
 
-def _parse_algos(text: str) -> list[str]:
-    from qrainbow_jax.config import PRESETS
+def _parse_algos(text: str, scenario: str) -> list[str]:
+    from experiments import train
 
+    allowed = tuple(train.load_backend(scenario).ALGOS)
     algos = [a.strip() for a in text.split(",") if a.strip()]
-    bad = [a for a in algos if a not in PRESETS]
+    bad = [a for a in algos if a not in allowed]
     if not algos or bad:
-        raise CompareError(f"--algos {text!r}: unknown {bad or 'empty list'}; presets: {PRESETS}")
+        raise CompareError(
+            f"--algos {text!r}: unknown {bad or 'empty list'}; presets on {scenario}: {allowed}"
+        )
     if len(set(algos)) != len(algos):
         raise CompareError(f"--algos {text!r} names an algorithm twice")
     return algos
@@ -131,11 +148,13 @@ def _parse_sets(items: Sequence[str], algos: Sequence[str]) -> dict[str, list[st
 
 def train_argv(args: argparse.Namespace, algo: str, sets: Sequence[str], root: Path) -> list[str]:
     """The ``experiments.train`` command line of one algorithm's run directory."""
+    task = tasks.report_for(args.scenario)
+    baseline_episodes = args.eval_episodes if task.baselines else 0
     argv = [
         "--scenario", args.scenario, "--algo", algo, "--seeds", str(args.seeds),
-        "--seed", str(args.seed), "--steps", str(args.steps), "--eval-every", "0",
-        "--eval-episodes", str(args.eval_episodes), "--baseline-episodes", str(args.eval_episodes),
-        "--out", str(root),
+        "--seed", str(args.seed), "--steps", str(args.steps),
+        "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
+        "--baseline-episodes", str(baseline_episodes), "--out", str(root),
     ]  # fmt: skip
     if args.chunk is not None:
         argv += ["--chunk", str(args.chunk)]
@@ -154,6 +173,7 @@ def check_same_run(root: Path, args: argparse.Namespace, algo: str) -> None:
         "seed": args.seed,
         "steps": args.steps,
         "eval_episodes": args.eval_episodes,
+        "eval_every": args.eval_every,
     }
     diff = {k: (stored.get(k), v) for k, v in want.items() if stored.get(k) != v}
     if diff:
@@ -196,64 +216,81 @@ def curve_grid(steps: int) -> np.ndarray:
     return np.linspace(0, steps, 81)
 
 
-def algo_result(root: Path, grid: np.ndarray) -> dict[str, Any]:
-    """Per-seed final evaluation, its summary and the training curves of a finished run."""
+def algo_result(root: Path, grid: np.ndarray, task: TaskReport) -> dict[str, Any]:
+    """Per-seed final evaluation, its summary and the learning curves of a finished run."""
     rd = rdir.RunDir(root)
     final = json.loads(rd.final_json.read_text())
     members = sorted(final["members"], key=lambda r: r["seed"])
     out: dict[str, Any] = {"seeds": [r["seed"] for r in members]}
-    for name, key in METRICS.items():
+    for name, key in task.metrics.items():
         out[name] = [r[f"{key}_mean"] for r in members]
     out["decisions"] = final.get("decisions", [[]])[0]
-    out["summary"] = {name: summarise(out[name]) for name in METRICS}
+    out["summary"] = {name: summarise(out[name]) for name in task.metrics}
     cfg = rd.read_config()
     out["config"] = {k: cfg[k] for k in CONFIG_KEYS}
-    curves = learning_curves(root, grid)
+    curves = learning_curves(root, grid, task)
     out["curves"] = {"decisions": grid.tolist()}
     for m, c in curves.items():
         out["curves"][m] = [[None if np.isnan(v) else float(v) for v in row] for row in c]
     return out
 
 
-def stored_curves(record: dict[str, Any]) -> dict[str, np.ndarray] | None:
-    """``{metric: f32[S, G]}`` from a JSON record's ``curves`` (None when it has none)."""
+def stored_curves(record: dict[str, Any], task: TaskReport) -> dict[str, np.ndarray] | None:
+    """``{curve: f32[S, G]}`` from a JSON record's ``curves`` (None when it has none)."""
     if "curves" not in record:
         return None
     return {
         m: np.asarray([[np.nan if v is None else v for v in row] for row in record["curves"][m]])
-        for m in CURVE_METRICS
+        for m in task.curves
     }
 
 
-def baselines_of(root: Path) -> dict[str, Any]:
+def baselines_of(root: Path, task: TaskReport) -> dict[str, Any]:
     final = json.loads(rdir.RunDir(root).final_json.read_text())
     return {
-        name: {m: {"mean": row[f"{k}_mean"], "std": row[f"{k}_std"]} for m, k in METRICS.items()}
+        name: {
+            m: {"mean": row[f"{k}_mean"], "std": row[f"{k}_std"]} for m, k in task.metrics.items()
+        }
         for name, row in final.get("baselines", {}).items()
     }
 
 
-def learning_curves(root: Path, grid: np.ndarray, smooth: int = 5) -> dict[str, np.ndarray]:
-    """``{metric: f32[S, G]}`` training-episode means on ``grid`` (NaN outside a seed's range).
-
-    Each seed's chunk rows (chunks without an ended episode skipped) are smoothed by a running
-    mean over ``smooth`` rows, then interpolated at the grid's decision counts.
-    """
+def _curve_rows(root: Path, log: str, seed: int, name: str, key: str) -> list[dict[str, Any]]:
+    """One seed's rows with a value of ``key``: chunk rows (``log="train"``) or its periodic
+    evaluations (``"eval"``, setting 0)."""
     from experiments import logging_utils as lu
 
+    rd = rdir.RunDir(root)
+    if log == "train":
+        rows = lu.read_jsonl(rd.member_log(name))
+    else:
+        rows = [r for r in lu.read_jsonl(rd.eval_log) if r.get("seed") == seed and not r["final"]]
+        rows = [r for r in rows if r.get("k", 0) == 0]
+    return [r for r in rows if r.get(key) is not None]
+
+
+def learning_curves(
+    root: Path, grid: np.ndarray, task: TaskReport, smooth: int = 5
+) -> dict[str, np.ndarray]:
+    """``{curve: f32[S, G]}`` on ``grid`` (NaN outside a seed's range), per ``task.curves``.
+
+    Training-episode curves (rows without an ended episode skipped) are smoothed by a running
+    mean over ``smooth`` rows; evaluation curves are taken as they are (each point is already
+    a mean over the greedy episodes). Both are interpolated at the grid's decision counts.
+    """
     cfg = rdir.RunDir(root).read_config()
-    names = rdir.member_names(1, cfg["seed_values"])[0]
-    out = {m: np.full((len(names), grid.size), np.nan) for m in CURVE_METRICS}
-    for s, name in enumerate(names):
-        log = lu.read_jsonl(rdir.RunDir(root).member_log(name))
-        rows = [r for r in log if r.get("cubes") is not None]
-        if not rows:
-            continue
-        k = min(smooth, len(rows))
-        x = np.asarray([r["decisions"] for r in rows], np.float64)[k - 1 :]
-        inside = (grid >= x[0]) & (grid <= x[-1])
-        for m in CURVE_METRICS:
-            y = np.convolve([r[m] for r in rows], np.ones(k) / k, mode="valid")
+    seeds = cfg["seed_values"]
+    names = rdir.member_names(1, seeds)[0]
+    out = {m: np.full((len(names), grid.size), np.nan) for m in task.curves}
+    for m, (log, key, _) in task.curves.items():
+        for s, name in enumerate(names):
+            rows = _curve_rows(root, log, seeds[s], name, key)
+            if not rows:
+                continue
+            k = min(smooth, len(rows)) if log == "train" else 1
+            x = np.asarray([r["decisions"] for r in rows], np.float64)[k - 1 :]
+            y = np.convolve([r[key] for r in rows], np.ones(k) / k, mode="valid")
+            inside = (grid >= x[0]) & (grid <= x[-1])
             out[m][s, inside] = np.interp(grid[inside], x, y)
     return out
 
@@ -274,33 +311,33 @@ def curve_band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def markdown(result: dict[str, Any]) -> str:
-    scenario = result["scenario"]
-    head = "| policy | seeds | cubes delivered | time cost (s) | robot collisions | return |"
+    task = tasks.report_for(result["scenario"])
+    names = list(task.metrics)
+    unit = "env steps" if task is tasks.SMAX else "robot decisions"
+    head = "| policy | seeds | " + " | ".join(task.labels[m] for m in names) + " |"
     lines = [
-        f"### {scenario}, {result['decisions']} robot decisions per seed",
+        f"### {result['scenario']}, {result['decisions']} {unit} per seed",
         "",
         f"Final greedy evaluation, {result['episodes']} episodes per seed: mean over seeds "
-        "[95% bootstrap CI over seeds]; per seed in the JSON. Baselines: mean ± std over "
-        "episodes.",
+        "[95% bootstrap CI over seeds]; per seed in the JSON."
+        + (" Baselines: mean ± std over episodes." if result["baselines"] else ""),
         "",
         head,
-        "|---|---|---|---|---|---|",
+        "|---|---|" + "---|" * len(names),
     ]
+    digits = 2 if task is tasks.SMAX else 1
     for algo, r in result["algos"].items():
         cells = []
-        for m in METRICS:
+        for m in names:
             s = r["summary"][m]
-            cells.append(f"{s['mean']:.1f} [{s['ci95'][0]:.1f}, {s['ci95'][1]:.1f}]")
+            lo, hi = s["ci95"]
+            cells.append(f"{s['mean']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]")
         lines.append(f"| {algo} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
     for name, b in result["baselines"].items():
-        cells = [f"{b[m]['mean']:.1f} ± {b[m]['std']:.1f}" for m in METRICS]
+        cells = [f"{b[m]['mean']:.1f} ± {b[m]['std']:.1f}" for m in names]
         lines.append(f"| {name} | – | " + " | ".join(cells) + " |")
-    for method, p in result["paper"].items():
-        t, c = p["time_cost"], p["collisions"]
-        lines.append(
-            f"| paper: {paper.METHOD_NAMES[method]} | – | all | {t[0]:.2f} ± {t[1]:.2f} | "
-            f"{c[0]:.2f} ± {c[1]:.2f} | – |"
-        )
+    for label, cells in tasks.paper_rows(task, result["paper"]):
+        lines.append(f"| {label} | – | " + " | ".join(cells.get(m, "–") for m in names) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -313,20 +350,22 @@ def plot(
     import matplotlib.pyplot as plt
     from matplotlib.ticker import FuncFormatter
 
-    fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(5 * len(CURVE_METRICS), 3.6))
-    for ax, (m, label) in zip(axes, CURVE_METRICS.items(), strict=True):
+    task = tasks.report_for(result["scenario"])
+    n = len(task.curves)
+    fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.6))
+    for ax, (m, (_, _, label)) in zip(np.atleast_1d(axes), task.curves.items(), strict=True):
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         for algo, c in curves.items():
             if c is None:  # a result kept from before curves were recorded
                 continue
             mean, lo, hi = curve_band(c[m])
-            n = len(result["algos"][algo]["seeds"])
-            (line,) = ax.plot(grid, mean, label=f"{algo} ({n} seeds)")
+            n_seeds = len(result["algos"][algo]["seeds"])
+            (line,) = ax.plot(grid, mean, label=f"{algo} ({n_seeds} seeds)")
             ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2)
-        ax.set_xlabel("robot decisions per seed")
-        ax.set_ylabel(f"{label} per training episode")
+        ax.set_xlabel(task.x_label)
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0].legend()
+    np.atleast_1d(axes)[0].legend()
     missing = [a for a, c in curves.items() if c is None]
     note = f" (no stored curves: {', '.join(missing)})" if missing else ""
     fig.suptitle(f"{result['scenario']}: mean over seeds, 95% bootstrap band{note}")
@@ -379,6 +418,8 @@ def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dic
         return {}
     old = json.loads(path.read_text())
     same = {"scenario": args.scenario, "decisions": args.steps, "episodes": args.eval_episodes}
+    if args.eval_every:  # the curves of a result evaluated during training
+        same["eval_every"] = args.eval_every
     diff = [f"{k} {old.get(k)!r} (asked {v!r})" for k, v in same.items() if old.get(k) != v]
     kept: dict[str, Any] = {}
     for algo, record in old.get("algos", {}).items():
@@ -411,51 +452,51 @@ def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dic
 def write_results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str, Any]:
     """(Re)write OUT.{json,md,png} from the finished run directories in ``roots`` and the
     matching algorithms of an earlier OUT.json (:func:`kept_results`)."""
+    task = tasks.report_for(args.scenario)
     grid = curve_grid(args.steps)
     kept = kept_results(args, list(roots))
-    fresh = {a: algo_result(r, grid) for a, r in roots.items()}
+    fresh = {a: algo_result(r, grid, task) for a, r in roots.items()}
     result: dict[str, Any] = {
         "scenario": args.scenario,
+        "task": task.kind,
         "decisions": args.steps,
         "episodes": args.eval_episodes,
+        **({"eval_every": args.eval_every} if args.eval_every else {}),
         "algos": {**kept, **fresh},
-        "baselines": baselines_of(next(iter(roots.values()))),
-        "paper": {
-            method: {
-                "time_cost": paper.TIME_COST_S[args.scenario][method],
-                "collisions": paper.ROBOT_COLLISIONS[args.scenario][method],
-            }
-            for method in ("qrainbow", "baseline")
-            if args.scenario in paper.TIME_COST_S
-        },
+        "baselines": baselines_of(next(iter(roots.values())), task),
+        "paper": tasks.paper_record(args.scenario),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rdir.write_json(args.out.with_suffix(".json"), result)
     args.out.with_suffix(".md").write_text(markdown(result))
-    curves = {a: stored_curves(r) for a, r in result["algos"].items()}
+    curves = {a: stored_curves(r, task) for a, r in result["algos"].items()}
     plot(result, curves, grid, args.out.with_suffix(".png"))
     return result
 
 
 def _validate(args: argparse.Namespace) -> tuple[list[str], dict[str, list[str]], Path]:
-    from gridworld import parse_scenario
-
     try:
-        parse_scenario(args.scenario)
+        tasks.check_scenario(args.scenario)
     except ValueError as e:
         raise CompareError(f"--scenario: {e}") from None
+    task = tasks.report_for(args.scenario)
+    if args.eval_episodes is None:
+        args.eval_episodes = task.eval_episodes
+    if args.eval_every is None:
+        args.eval_every = task.eval_every
     problem = st.below_minimum(
         (
             ("--seeds", args.seeds, 1),
             ("--seed", args.seed, 0),
             ("--steps", args.steps, 1),
             ("--eval-episodes", args.eval_episodes, 1),
+            ("--eval-every", args.eval_every, 0),
             ("--chunk", args.chunk if args.chunk is not None else 1, 1),
         )
     )
     if problem:
         raise CompareError(problem)
-    algos = _parse_algos(args.algos)
+    algos = _parse_algos(args.algos, args.scenario)
     sets = _parse_sets(args.set, algos)
     runs = args.runs or Path("runs") / f"compare_{args.scenario}_{args.steps}"
     for algo in algos:

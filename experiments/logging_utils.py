@@ -214,14 +214,19 @@ def t_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, mean - half, mean + half
 
 
-CURVES = (
-    ("return", "episode return"),
-    ("time_cost", "time cost (s)"),
-    ("cubes", "cubes delivered"),
-    ("collisions", "robot collisions"),
-    ("loss", "loss"),
-    ("eval_time_cost", "evaluation time cost (s)"),
-)
+CURVE_LABELS = {
+    "return": "episode return",
+    "time_cost": "time cost (s)",
+    "cubes": "cubes delivered",
+    "collisions": "robot collisions",
+    "win_rate": "win rate (training episodes)",
+    "loss": "loss",
+    "eval_time_cost": "evaluation time cost (s)",
+    "eval_return": "test return",
+    "eval_win_rate": "test win rate",
+}
+# the grid world's figures (a backend may name others: ``backend.CURVES``)
+CURVES = ("return", "time_cost", "cubes", "collisions", "loss", "eval_time_cost")
 
 
 def plot_curves(
@@ -230,8 +235,12 @@ def plot_curves(
     labels: Sequence[str],
     out_dir: Path,
     title: str,
+    names: Sequence[str] = CURVES,
+    x_label: str = "robot decisions (per seed)",
 ) -> list[Path]:
-    """One PNG per metric; ``logs[k][s]`` are member rows. Returns the written paths."""
+    """One PNG per metric; ``logs[k][s]`` are member rows. Returns the written paths.
+
+    A metric that no row has gets no figure."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -239,7 +248,8 @@ def plot_curves(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, label in CURVES:
+    for name in names:
+        label = CURVE_LABELS[name]
         fig, ax = plt.subplots(figsize=(6, 3.6))
         drawn = False
         for k, members in enumerate(logs):
@@ -257,7 +267,7 @@ def plot_curves(
             continue
         n_seeds = len(logs[0])
         band = f"95% t-interval over {n_seeds} seeds" if n_seeds > 1 else "1 seed (no band)"
-        ax.set_xlabel("robot decisions (per seed)")
+        ax.set_xlabel(x_label)
         ax.set_ylabel(label)
         ax.set_title(f"{title}\n{band}", fontsize=9)
         ax.legend(fontsize=7)
@@ -401,7 +411,8 @@ def baselines_markdown(
 
 
 def eval_brief(summary: Mapping[str, Any]) -> str:
-    """Short text for the progress bar: pooled time cost / cubes of setting 0."""
+    """Short text for the progress bar: setting 0's pooled time cost, cubes and collisions
+    (grid world) or win rate and return (SMAX)."""
     p = summary["pooled"][0]
     parts = []
     if "time_cost_mean" in p:
@@ -410,4 +421,6 @@ def eval_brief(summary: Mapping[str, Any]) -> str:
         parts.append(f"cubes {p['cubes_delivered_mean']:.1f}")
     if "robot_collisions_mean" in p:
         parts.append(f"coll {p['robot_collisions_mean']:.1f}")
+    if "win_rate_mean" in p and "cubes_delivered_mean" not in p:
+        parts.append(f"win rate {p['win_rate_mean']:.2f} return {p['return_mean']:.2f}")
     return " ".join(parts)

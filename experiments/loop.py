@@ -326,8 +326,15 @@ class TrainLoop:
         self.log.flush()
         logs = [[lu.read_jsonl(self.rd.member_log(n)) for n in row] for row in self.names]
         evals = lu.read_jsonl(self.rd.eval_log)
+        backend = self.program.backend
         curves = lu.plot_curves(
-            logs, evals, self.labels, self.rd.curves, f"{self.cfg['scenario']} {self.cfg['algo']}"
+            logs,
+            evals,
+            self.labels,
+            self.rd.curves,
+            f"{self.cfg['scenario']} {self.cfg['algo']}",
+            getattr(backend, "CURVES", lu.CURVES),
+            getattr(backend, "X_LABEL", "robot decisions (per seed)"),
         )
         self.close()
         self.status("finished", decisions=totals["decisions"].tolist(), train_wall_s=train_wall)

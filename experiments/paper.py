@@ -1,4 +1,4 @@
-"""The paper's robot-task results (Zhang et al., RA-L 2023, Tables III and IV), for comparison.
+"""The paper's results (Zhang et al., RA-L 2023): robot tasks (Tables III, IV) and SMAC (Table II).
 
 Each scenario maps to ``{"qrainbow": (mean, std), "baseline": (mean, std)}`` per metric over the
 paper's 20 evaluation episodes; the baseline is independent DQN with spatial intention maps
@@ -47,3 +47,23 @@ ROBOT_COLLISIONS: dict[str, dict[str, tuple[float, float]]] = {
 
 # the paper's two methods, and the presets that stand for them here
 METHOD_NAMES = {"qrainbow": "Qrainbow", "baseline": "independent DQN (iql_sim)"}
+
+# Table II: SMAC test win rates (%) of the paper's Qrainbow, Qatten and QMIX
+SMAC_WIN_RATE: dict[str, dict[str, int]] = {
+    "qrainbow": {"2s_vs_1sc": 100, "3s5z": 93, "3s_vs_5z": 93, "5m_vs_6m": 80},
+    "qatten": {"2s_vs_1sc": 100, "3s5z": 88, "3s_vs_5z": 89, "5m_vs_6m": 61},
+    "qmix": {"2s_vs_1sc": 100, "3s5z": 91, "3s_vs_5z": 64, "5m_vs_6m": 30},
+}
+SMAC_NAMES = {"qrainbow": "Qrainbow", "qatten": "Qatten", "qmix": "QMIX"}
+# the SMAX map standing for each SMAC map of Table II: 2s_vs_1sc has a building (a spine
+# crawler) that SMAX lacks; 3m is SMAC's other easy map that every method solves, the smallest
+# SMAX map, and like 2s_vs_1sc has one unit type
+SMAC_STAND_IN = {"3m": "2s_vs_1sc", "3s5z": "3s5z", "3s_vs_5z": "3s_vs_5z", "5m_vs_6m": "5m_vs_6m"}
+
+
+def smac_win_rates(smax_map: str) -> list[tuple[str, str, int]]:
+    """(method, SMAC map, win rate %) of Table II for the SMAC map ``smax_map`` stands for."""
+    smac = SMAC_STAND_IN.get(smax_map)
+    if smac is None:
+        return []
+    return [(SMAC_NAMES[m], smac, rates[smac]) for m, rates in SMAC_WIN_RATE.items()]

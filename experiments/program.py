@@ -31,6 +31,9 @@ from experiments import settings as st
 from experiments.logging_utils import metrics_as_dict
 
 EVAL_SALT = 0x5EED
+# the name of the vmap over the K·S members: a trainer may use it in collectives (e.g. to keep
+# a while loop's predicate unbatched by waiting for every member, lax.pmax)
+MEMBER_AXIS = "members"
 FINAL_EVAL = 1 << 30
 BASELINE_EVAL = FINAL_EVAL + 1  # eval-key index of the baseline policies' episodes
 
@@ -74,7 +77,7 @@ class Program:
             return x.reshape((k, s, *x.shape[1:]))
 
         def wrapped(*args):
-            out = jax.vmap(fn)(*jax.tree.map(flat, args))
+            out = jax.vmap(fn, axis_name=MEMBER_AXIS)(*jax.tree.map(flat, args))
             return jax.tree.map(unflat, out)
 
         return wrapped

@@ -77,6 +77,27 @@ class ConfigError(ValueError):
     """A bad option value; the message names it and the allowed values."""
 
 
+def option_defaults(backend: Any) -> dict[str, Any]:
+    """The defaults of ``OPTIONS`` with the backend's own (``backend.OPTION_DEFAULTS``)."""
+    return {n: d for n, (d, _) in OPTIONS.items()} | dict(getattr(backend, "OPTION_DEFAULTS", {}))
+
+
+def check_scenario(scenario: str, backend: Any) -> None:
+    """ValueError unless the backend trains on ``scenario`` (the grid world's by default)."""
+    check = getattr(backend, "check_scenario", None)
+    if check is not None:
+        check(scenario)
+        return
+    from gridworld import parse_scenario
+
+    parse_scenario(scenario)
+
+
+def env_keys(backend: Any) -> tuple[str, ...]:
+    """The ``env.<name>`` override keys of the backend's environment."""
+    return tuple(getattr(backend, "ENV_KEYS", ENV_KEYS))
+
+
 def parse_scalar(text: str, current: Any, key: str) -> Any:
     """Parse ``text`` to the type of ``current`` (see ``config.parse_value``), naming ``key``."""
     try:
@@ -162,6 +183,7 @@ def _lookup(key: str, learner: Any, train: Any, backend: Any) -> tuple[str, str]
             flag = "--" + option.replace("_", "-")
             raise ConfigError(f"{key!r} is set by {flag}; use {flag} instead of --set")
     t_keys = train_keys(backend)
+    e_keys = env_keys(backend)
     if "." in key and key in learner_keys:  # "replay.capacity": a learner section
         return "learner", key
     if "." in key:
@@ -169,7 +191,7 @@ def _lookup(key: str, learner: Any, train: Any, backend: Any) -> tuple[str, str]
         ok = {
             "learner": rest in learner_keys,
             "train": rest in t_keys,
-            "env": rest in ENV_KEYS,
+            "env": rest in e_keys,
         }
         if section not in ok:
             raise ConfigError(
@@ -179,13 +201,14 @@ def _lookup(key: str, learner: Any, train: Any, backend: Any) -> tuple[str, str]
             allowed = {
                 "learner": sorted(learner_keys),
                 "train": sorted(t_keys),
-                "env": list(ENV_KEYS),
+                "env": list(e_keys),
             }[section]
-            raise ConfigError(f"unknown key {key!r}; {section} keys: {', '.join(allowed)}")
+            names = ", ".join(allowed) or "none"
+            raise ConfigError(f"unknown key {key!r}; {section} keys: {names}")
         return section, rest
     owners = [
         s
-        for s, keys in (("learner", learner_keys), ("train", t_keys), ("env", set(ENV_KEYS)))
+        for s, keys in (("learner", learner_keys), ("train", t_keys), ("env", set(e_keys)))
         if key in keys
     ]
     if len(owners) == 1:
@@ -193,7 +216,7 @@ def _lookup(key: str, learner: Any, train: Any, backend: Any) -> tuple[str, str]
     if not owners:
         raise ConfigError(
             f"unknown key {key!r}; learner keys: {', '.join(sorted(learner_keys))}; "
-            f"train keys: {', '.join(sorted(t_keys))}; env keys: {', '.join(ENV_KEYS)}"
+            f"train keys: {', '.join(sorted(t_keys))}; env keys: {', '.join(e_keys) or 'none'}"
         )
     raise ConfigError(f"ambiguous key {key!r}: prefix it with one of {[o + '.' for o in owners]}")
 
@@ -334,17 +357,16 @@ def resolve(
     """
     file_data = dict(file_data or {})
     out: dict[str, Any] = {"format": FORMAT}
-    for name, (default, _) in OPTIONS.items():
+    defaults = option_defaults(backend)
+    for name in OPTIONS:
         value = cli.get(name)
         if value is None:
-            value = file_data.get(name, default)
+            value = file_data.get(name, defaults[name])
         out[name] = value
     for name in INT_OPTIONS:
         out[name] = _int_option(name, out[name])
-    from gridworld import parse_scenario
-
     try:
-        parse_scenario(out["scenario"])
+        check_scenario(out["scenario"], backend)
     except ValueError as err:
         raise ConfigError(f"--scenario: {err}") from None
     algos = tuple(backend.ALGOS)

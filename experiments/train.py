@@ -96,8 +96,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     """The options every command that trains shares (``settings.OPTIONS``) and ``--set``."""
     from gridworld import SCENARIOS
     from qrainbow_jax.config import PRESETS
+    from qrainbow_jax.smax import MAPS
 
-    choices = {"scenario": SCENARIOS, "algo": PRESETS}
+    smax = ", ".join(SMAX_PREFIX + m for m in MAPS)
+    choices = {"scenario": (*SCENARIOS, f"or a SMAX map: {smax}"), "algo": PRESETS}
     for name, (default, help_) in st.OPTIONS.items():
         flag = "--" + name.replace("_", "-")
         if name in choices:
@@ -137,17 +139,40 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def load_backend() -> Any:
-    """The real trainer backend, :mod:`experiments.backend` (imported on first use).
+SMAX_PREFIX = "smax:"
+
+
+def load_backend(scenario: str | None = None) -> Any:
+    """The trainer backend of ``scenario`` (imported on first use): :mod:`experiments.smax_backend`
+    for ``smax:<map>``, else :mod:`experiments.backend` (the grid world).
 
     Raises:
         settings.ConfigError: the backend cannot be imported (for example jax is missing).
     """
     try:
-        from experiments import backend
+        if scenario is not None and str(scenario).startswith(SMAX_PREFIX):
+            from experiments import smax_backend as backend
+        else:
+            from experiments import backend
     except ImportError as e:
         raise st.ConfigError(f"the trainer is not available ({e})") from None
     return backend
+
+
+def scenario_of(args: argparse.Namespace) -> str | None:
+    """The scenario a command asks for: ``--scenario``, else the ``--config`` file's, else the
+    stored run's with ``--resume`` (None: the default). Unreadable files are left to the
+    checks that name them."""
+    try:
+        if args.resume is not None:
+            return rdir.RunDir(args.resume).read_config().get("scenario")
+        if args.scenario is not None:
+            return args.scenario
+        if args.config is not None:
+            return st.load_config_file(args.config).get("scenario")
+    except (OSError, ValueError, rdir.RunDirError):
+        return None
+    return None
 
 
 def versions() -> dict[str, Any]:
@@ -247,7 +272,7 @@ def main(
         return int(e.code or 0)
     enable_compilation_cache()
     try:
-        backend = backend or load_backend()
+        backend = backend or load_backend(scenario_of(args))
         if args.resume is not None:
             resolved = _resolve_resume(args, backend)
             root, resume = args.resume, True

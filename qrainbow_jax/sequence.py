@@ -150,7 +150,8 @@ class RunnerState:
 # construction
 
 
-def _check_cfg(cfg: LearnerConfig) -> None:
+def check_config(cfg: LearnerConfig) -> None:
+    """ValueError naming a learner switch the episode loop does not implement."""
     bad = {
         "mixer.kind": (cfg.mixer.kind, ("vdn", "qmix", "qatten")),
         "distributional": (cfg.distributional, ("off",)),
@@ -166,8 +167,8 @@ def _check_cfg(cfg: LearnerConfig) -> None:
 
 
 def build_trainer(cfg: LearnerConfig, env: SmaxEnv, settings: LoopSettings) -> Trainer:
-    """Modules and buffer for ``cfg`` on ``env`` (validated; see ``_check_cfg``)."""
-    _check_cfg(cfg)
+    """Modules and buffer for ``cfg`` on ``env`` (validated; see ``check_config``)."""
+    check_config(cfg)
     net = cfg.network
     cls = GRUAgent if net.agent == "gru" else MLPAgent
     agent = cls(env.n_actions, net.hidden_dim, dueling=cfg.dueling)
@@ -696,26 +697,42 @@ def _select(pred: jax.Array, new, old):
 
 
 def train_iteration(
-    trainer: Trainer, runner: RunnerState, hp: HyperParams, seed_axis: str | None = None
+    trainer: Trainer,
+    runner: RunnerState,
+    hp: HyperParams,
+    seed_axis: str | None = None,
+    active: jax.Array | bool = True,
 ):
-    """Collect n_envs episodes, add them, learn once (when a batch fits), maybe copy target."""
+    """Collect n_envs episodes, add them, learn once (when a batch fits), maybe copy target.
+
+    ``active`` (``bool[]``) False leaves the runner as it was (a run that has its budget or was
+    halted stands still under a vmap over runs; the stored episodes are not copied).
+    -> (runner, metrics): loss, td_abs_mean, grad_norm, epsilon, the collected episodes' mean
+    ``train_win`` and ``train_return``, ``learned`` and ``nonfinite`` (f32 flags).
+    """
     s = trainer.settings
+    active = jnp.asarray(active, jnp.bool_)
     key, k_col, k_learn = jax.random.split(runner.key, 3)
     eps = acting.linear_epsilon(
         runner.env_steps, s.epsilon_start, s.epsilon_end, s.epsilon_anneal_steps
     )
     episodes = collect(trainer, runner.params, k_col, eps, s.n_envs, seed_axis)
-    buf = trainer.buffer.add(runner.buffer, episodes)
-    n_steps = jnp.sum(episodes.filled.astype(jnp.int32))
-    runner = runner.replace(buffer=buf, key=key, env_steps=runner.env_steps + n_steps)
-    ready = buf.size >= trainer.cfg.replay.batch_size
+    buf = trainer.buffer.add(runner.buffer, episodes, active)
+    n_steps = jnp.where(active, jnp.sum(episodes.filled.astype(jnp.int32)), 0)
+    runner = runner.replace(
+        buffer=buf,
+        key=jnp.where(active, key, runner.key),
+        env_steps=runner.env_steps + n_steps,
+    )
+    ready = active & (buf.size >= trainer.cfg.replay.batch_size)
     params, opt_state, buf2, m = learn_step(trainer, runner, k_learn, hp, seed_axis)
     # learn_step changes only the priorities: select those, never the stored episodes
     new = (params, opt_state, buf2.replace(items=None))
     old = (runner.params, runner.opt_state, buf.replace(items=None))
     params, opt_state, buf2 = _select(ready, new, old)
     buf2 = buf2.replace(items=buf.items)
-    ep_before, ep_after = runner.episodes, runner.episodes + s.n_envs
+    ep_before = runner.episodes
+    ep_after = ep_before + jnp.where(active, s.n_envs, 0)
     due = ready & (ep_after // hp.target_period > ep_before // hp.target_period)
     target = _select(due, params, runner.target_params)
     runner = runner.replace(
@@ -727,6 +744,7 @@ def train_iteration(
         updates=runner.updates + ready.astype(jnp.int32),
     )
     metrics = dict(m, epsilon=eps, train_win=jnp.mean(episodes.won.astype(jnp.float32)))
+    metrics["train_return"] = jnp.mean(jnp.sum(episodes.reward, axis=-1))
     metrics["learned"] = ready.astype(jnp.float32)
     metrics["nonfinite"] = (ready & ~jnp.isfinite(m["loss"])).astype(jnp.float32)
     return runner, metrics

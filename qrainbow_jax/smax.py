@@ -154,8 +154,7 @@ def make_env(map_name: str, **env_kwargs: Any) -> SmaxEnv:
     """
     if map_name not in MAPS:
         raise ValueError(f"map_name={map_name!r} is not a SMAX map; allowed: {list(MAPS)}")
-    from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
-
+    HeuristicEnemySMAX, map_name_to_scenario = _import_smax()
     env = HeuristicEnemySMAX(scenario=map_name_to_scenario(map_name), **env_kwargs)
     n = env.num_agents
     return SmaxEnv(
@@ -168,3 +167,20 @@ def make_env(map_name: str, **env_kwargs: Any) -> SmaxEnv:
         state_dim=env.state_size,
         episode_limit=env.max_steps,
     )
+
+
+def _import_smax() -> tuple[Any, Any]:
+    """JaxMARL's SMAX classes, imported without losing the caller's ``sys.stdout``/``stderr``.
+
+    Importing ``jaxmarl.environments`` imports its MuJoCo environments, which silence the
+    import and then set ``sys.stdout``/``sys.stderr`` to ``sys.__stdout__``/``__stderr__``
+    instead of what they were (a redirected or captured stream is dropped); this puts them back.
+    """
+    import sys
+
+    out, err = sys.stdout, sys.stderr
+    try:
+        from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
+    finally:
+        sys.stdout, sys.stderr = out, err
+    return HeuristicEnemySMAX, map_name_to_scenario

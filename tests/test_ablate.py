@@ -35,15 +35,21 @@ def test_summary_intervals_bracket_their_statistic_and_collapse_on_equal_values(
     assert same["iqm_ci95"] == [2.0, 2.0] and same["p_improvement"] == 0.5
 
 
-@pytest.mark.parametrize("name", list(ablate.VARIANTS))
-def test_every_variant_is_a_valid_training_configuration(name):
-    """Each variant's overrides pass the training CLI's parser and validation, and change the
-    full method's configuration (the full method itself excepted)."""
-    from experiments import backend, settings
+@pytest.mark.parametrize(
+    "task, name",
+    [("4R-SmallEmpty", n) for n in ablate.GRID_VARIANTS]
+    + [("smax:3m", n) for n in ablate.SMAX_VARIANTS],
+)
+def test_every_variant_is_a_valid_training_configuration(task, name):
+    """Each variant's overrides pass the training CLI's parser and validation on its task,
+    and change the full method's configuration (the full method itself excepted)."""
+    from experiments import settings, train
 
-    overrides = dict(s.split("=", 1) for s in ablate.VARIANTS[name])
-    owned = {"total_decisions": 1000}
-    learner, train, _ = settings.apply_overrides(ablate.BASE_PRESET, overrides, backend, owned)
+    backend = train.load_backend(task)
+    overrides = dict(s.split("=", 1) for s in ablate.variants_for(task)[name])
+    owned = {"total_decisions": 100_000}
+    learner, trained, _ = settings.apply_overrides(ablate.BASE_PRESET, overrides, backend, owned)
+    backend.validate(learner, trained, {})
     full, _, _ = settings.apply_overrides(ablate.BASE_PRESET, {}, backend, owned)
     assert (learner == full) == (name == ablate.FULL)
 
@@ -53,6 +59,8 @@ def test_every_variant_is_a_valid_training_configuration(name):
     [
         (["--task", "4X-Nowhere"], "4X-Nowhere"),
         (["--variants", "qrainbow,no_wings"], "no_wings"),
+        (["--task", "smax:3m", "--variants", "plus_noisy"], "plus_noisy"),
+        (["--task", "smax:9m"], "smax:9m"),
         (["--variants", "no_per,no_per"], "twice"),
         (["--seeds", "1"], "--seeds=1"),
         (["--steps", "0"], "--steps=0"),

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import compare
+from experiments import compare, tasks
 
 pytestmark = pytest.mark.compile_heavy
 
@@ -42,10 +42,29 @@ def test_learning_curves_smooth_and_interpolate_a_seeds_chunks(tmp_path: Path):
     ]
     (root / "metrics" / "seed4.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     grid = np.array([0.0, 300.0, 350.0, 400.0])
-    out = compare.learning_curves(root, grid, smooth=2)
+    out = compare.learning_curves(root, grid, tasks.GRID, smooth=2)
     # running means over 2 rows: cubes (0+2)/2 = 1 at 300, (2+4)/2 = 3 at 400
     np.testing.assert_allclose(out["cubes"][0], [np.nan, 1.0, 2.0, 3.0])
     np.testing.assert_allclose(out["collisions"][0], [np.nan, 8.0, 6.0, 4.0])
+
+
+def test_smax_curves_are_the_periodic_tests_of_setting_0_taken_as_they_are(tmp_path: Path):
+    root = tmp_path / "run"
+    (root / "metrics").mkdir(parents=True)
+    (root / "config.json").write_text(json.dumps({"seed_values": [0, 1]}))
+    rows = [
+        {"k": 0, "seed": 0, "final": False, "decisions": 100, "win_rate_mean": 0.0},
+        {"k": 0, "seed": 1, "final": False, "decisions": 120, "win_rate_mean": 0.5},
+        {"k": 1, "seed": 0, "final": False, "decisions": 100, "win_rate_mean": 0.9},
+        {"k": 0, "seed": 0, "final": False, "decisions": 300, "win_rate_mean": 1.0},
+        {"k": 0, "seed": 0, "final": True, "decisions": 300, "win_rate_mean": 0.2},
+    ]
+    (root / "metrics" / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    grid = np.array([0.0, 100.0, 200.0, 300.0])
+    out = compare.learning_curves(root, grid, tasks.SMAX)
+    np.testing.assert_allclose(out["win_rate"][0], [np.nan, 0.0, 0.5, 1.0])
+    np.testing.assert_allclose(out["win_rate"][1], [np.nan] * 4)  # one point at 120: no span
+    assert np.isnan(out["return"]).all()  # no return in these rows
 
 
 @pytest.mark.parametrize(

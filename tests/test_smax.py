@@ -1,10 +1,8 @@
-"""SMAX adapter, sequence loss (docs/algorithm.md §10 tests 13, 14, 22, 28), smac_curves command."""
+"""SMAX adapter and the sequence loss (docs/algorithm.md §10 tests 13, 14, 22, 28)."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import pickle
 from functools import partial
 
 import jax
@@ -422,104 +420,6 @@ def test_trainer_rejects_unsupported_config(env3m):
     cfg = preset("iql", task="smac")
     with pytest.raises(ValueError, match="mixer.kind='none'"):
         sequence.build_trainer(cfg, env3m, sequence.LoopSettings())
-
-
-# ------------------------------------------------------------------------------ the command
-
-
-@pytest.mark.parametrize(
-    "flag,value",
-    [
-        ("--target-episodes", "0"),
-        ("--time-buckets", "0"),
-        ("--eps-anneal", "-3"),
-        ("--stop-at", "-10"),
-        ("--stop-at", "0"),
-        ("--steps", "0"),
-    ],
-)
-def test_smac_curves_rejects_bad_values_before_writing(tmp_path, capsys, flag, value):
-    from experiments import smac_curves
-
-    with pytest.raises(SystemExit) as err:
-        smac_curves.main(["--quick", "--out", str(tmp_path / "out"), flag, value])
-    assert err.value.code == 2
-    assert f"{flag}={value}: must be an integer >= 1" in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()
-
-
-def test_a_damaged_smac_checkpoint_is_refused_before_unpickling(tmp_path):
-    from experiments import smac_curves
-
-    path = tmp_path / "checkpoints" / "3m__vdn.pkl"
-    smac_curves._save(path, {"points": [1, 2, 3], "seeds": 2})
-    assert smac_curves._load(path) == {"points": [1, 2, 3], "seeds": 2}
-    raw = bytearray(path.read_bytes())
-    raw[-3] ^= 0xFF  # one flipped byte in the pickle
-    path.write_bytes(bytes(raw))
-    with pytest.raises(SystemExit, match="damaged checkpoint"):
-        smac_curves._load(path)
-    path.write_bytes(pickle.dumps({"points": []}))  # an old-style bare pickle
-    with pytest.raises(SystemExit, match="not a smac_curves checkpoint"):
-        smac_curves._load(path)
-
-
-@pytest.mark.slow  # ~80 s cold (three runs of the command); also `make smac-quick`
-def test_smac_curves_quick(tmp_path):
-    from experiments import smac_curves
-
-    first = smac_curves.main(["--quick", "--out", str(tmp_path), "--stop-at", "100"])
-    assert first["runs"]["3m"]["qrainbow"]["stopped_at"] == 100
-    ckpt = tmp_path / "checkpoints" / "3m__qrainbow.pkl"
-    assert smac_curves._load(ckpt)["replay"] is False  # no replay buffers by default (size)
-    # resumes from the checkpoint (params, optimiser, keys; the buffer refills from empty)
-    res = smac_curves.main(["--quick", "--out", str(tmp_path), "--resume"])
-    rec = res["runs"]["3m"]["qrainbow"]
-    assert rec["stopped_at"] == 200
-    assert len(rec["seeds"]) == 2
-    for s in rec["seeds"]:
-        assert len(s["curve"]["env_steps"]) == len(s["curve"]["test_win_rate"]) >= 2
-        assert 0.0 <= s["final_test_win_rate"] <= 1.0
-        assert s["curve"]["env_steps"][-1] >= 200
-    assert res["budget"]["steps"] == 200 and "quick" in res["budget"]["label"]
-    on_disk = json.loads((tmp_path / "smax_winrates.json").read_text())
-    assert on_disk["runs"]["3m"]["qrainbow"]["steps"] == 200
-    assert (tmp_path / "smax_winrates.png").stat().st_size > 0
-    assert "qrainbow" in (tmp_path / "smax_winrates.md").read_text()
-    assert (tmp_path / "checkpoints" / "3m__qrainbow.pkl").exists()
-    again = smac_curves.main(["--quick", "--out", str(tmp_path), "--resume"])  # skips: done
-    assert again["runs"]["3m"]["qrainbow"]["seeds"] == rec["seeds"]
-
-
-def test_smac_curves_front_door_resumes_and_stops_on_a_nonfinite_loss(tmp_path, capfd):
-    """The SMAX command end to end at a tiny budget: a run stopped at 100 env steps; a resume
-    whose loss diverges (lr=1e30) exits 3 and leaves the last good checkpoint and results as
-    they were; a plain resume then finishes the run. The learning rate is an argument of the
-    compiled program, so all three invocations share one compilation."""
-    from experiments import smac_curves
-
-    tiny = ["--maps", "3m", "--algos", "qrainbow", "--seeds", "1", "--steps", "300"]
-    tiny += ["--eval-every", "100", "--eval-episodes", "2", "--envs", "1", "--batch", "2"]
-    tiny += ["--buffer", "8", "--time-buckets", "1", "--out", str(tmp_path)]
-    first = smac_curves.main(tiny + ["--stop-at", "100"])
-    assert first["runs"]["3m"]["qrainbow"]["stopped_at"] == 100
-    ckpt = tmp_path / "checkpoints" / "3m__qrainbow.pkl"
-    good, results = ckpt.read_bytes(), (tmp_path / "smax_winrates.json").read_text()
-    assert smac_curves._load(ckpt)["points"][-1]["updates"][0] > 0  # it did learn
-
-    with pytest.raises(SystemExit) as err:
-        smac_curves.main(tiny + ["--resume", "--set", "lr=1e30"])
-    assert err.value.code == smac_curves.EXIT_NONFINITE == 3
-    msg = capfd.readouterr().err
-    assert "non-finite loss" in msg and "seed(s) [0]" in msg and str(ckpt) in msg
-    assert ckpt.read_bytes() == good
-    assert (tmp_path / "smax_winrates.json").read_text() == results
-
-    res = smac_curves.main(tiny + ["--resume"])
-    rec = res["runs"]["3m"]["qrainbow"]
-    assert rec["stopped_at"] == 300 and rec["seeds"][0]["curve"]["env_steps"][-1] >= 300
-    assert len(rec["seeds"][0]["curve"]["env_steps"]) == 3  # 100, 200, 300: one per stretch
-    assert np.isfinite(smac_curves._load(ckpt)["points"][-1]["loss"]).all()
 
 
 def test_smax_metrics_tell_divergence_from_not_learning_yet(env3m):

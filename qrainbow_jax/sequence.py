@@ -27,9 +27,12 @@ a* is the online masked argmax (double Q) or the target one.
 Public API
 ----------
 ``build_trainer(cfg, env, settings) -> Trainer``; ``init_runner(trainer, key) -> RunnerState``
-``train_chunk(trainer, runner, n_iters) -> (runner, metrics)``: ``n_iters`` iterations of
-    [collect ``settings.n_envs`` episodes ε-greedily → add → one learning step → target check].
-``evaluate(trainer, params, key, n_episodes) -> {"win_rate", "return", "length"}`` (greedy).
+``train_iteration(trainer, runner, hp, seed_axis, active) -> (runner, metrics)``: collect
+    ``settings.n_envs`` episodes ε-greedily → add → one learning step → target check (the
+    iteration ``experiments.smax_backend`` scans in the training CLI's chunks).
+``collect(trainer, params, key, epsilon, n_episodes, seed_axis) -> Episode`` (ε 0: greedy tests).
+``train_until(trainer, runner, target_steps, hp, seed_axis)``: iterations until a step count
+    (the throughput benchmark's loop).
 ``episode_masks``, ``sequence_td``, ``sequence_loss``, ``episode_priorities``: the loss pieces.
 Seeds are a vmap axis; name it and pass the name, which keeps the loop predicates unbatched:
 ``jax.jit(jax.vmap(partial(train_until, trainer, seed_axis="seed"), (0, None), axis_name="seed"))``.
@@ -609,18 +612,6 @@ def collect(
     )
 
 
-def evaluate(
-    trainer: Trainer, params, key: jax.Array, n_episodes: int, seed_axis: str | None = None
-) -> dict[str, jax.Array]:
-    """Greedy test episodes: {"win_rate", "return", "length"} f32[] (means over episodes)."""
-    eps = collect(trainer, params, key, 0.0, n_episodes, seed_axis)
-    return {
-        "win_rate": jnp.mean(eps.won.astype(jnp.float32)),
-        "return": jnp.mean(jnp.sum(eps.reward, axis=-1)),
-        "length": jnp.mean(jnp.sum(eps.filled.astype(jnp.float32), axis=-1)),
-    }
-
-
 # --------------------------------------------------------------------------------------------
 # learning
 
@@ -750,39 +741,14 @@ def train_iteration(
     return runner, metrics
 
 
+_LOGGED = ("loss", "td_abs_mean", "grad_norm", "train_win", "epsilon")
+
+
 def _masked_means(sums: dict, learned, nonfinite) -> dict:
     """Per-update means of the logged metrics (NaN only when nothing learned), plus the
     number of updates and of updates whose loss was not finite."""
     out = {k: sums[k] / jnp.where(learned > 0, learned, jnp.nan) for k in _LOGGED}
     return dict(out, updates=learned, nonfinite_updates=nonfinite)
-
-
-def train_chunk(
-    trainer: Trainer,
-    runner: RunnerState,
-    n_iters: int,
-    hp: HyperParams | None = None,
-    seed_axis: str | None = None,
-):
-    """``n_iters`` iterations under ``lax.scan``. -> (runner, metrics): the logged metrics
-    averaged over the chunk's updates (NaN when none learned), ``updates`` and
-    ``nonfinite_updates`` (updates whose loss was NaN or inf: the run has diverged).
-
-    ``hp`` defaults to ``HyperParams.from_config``; ``target_period`` counts EPISODES here
-    (PyMARL2's ``target_update_interval: 200`` episodes).
-    """
-    hp = HyperParams.from_config(trainer.cfg) if hp is None else hp
-
-    def body(r, _):
-        return train_iteration(trainer, r, hp, seed_axis)
-
-    runner, ms = jax.lax.scan(body, runner, None, length=n_iters)
-    ok = ms["learned"] > 0
-    sums = {k: jnp.sum(jnp.where(ok, ms[k], 0.0)) for k in _LOGGED}
-    return runner, _masked_means(sums, jnp.sum(ms["learned"]), jnp.sum(ms["nonfinite"]))
-
-
-_LOGGED = ("loss", "td_abs_mean", "grad_norm", "train_win", "epsilon")
 
 
 def train_until(
@@ -820,24 +786,3 @@ def train_until(
 
     runner, sums = jax.lax.while_loop(cond, body, (runner, zeros))
     return runner, _masked_means(sums, sums["learned"], sums["nonfinite"])
-
-
-def train_and_evaluate(
-    trainer: Trainer,
-    runner: RunnerState,
-    target_steps,
-    n_test: int,
-    hp: HyperParams | None = None,
-    seed_axis: str | None = None,
-):
-    """``train_until`` then a greedy test on ``n_test`` episodes, in one program.
-
-    Pass ``hp`` as an argument of the compiled program to change the learning rate, γ and
-    the other traced hyper-parameters without compiling again.
-    -> (runner, {**train metrics, "test_win_rate", "test_return", "test_length"}).
-    """
-    runner, m = train_until(trainer, runner, target_steps, hp, seed_axis=seed_axis)
-    key, k_test = jax.random.split(runner.key)
-    test = evaluate(trainer, runner.params, k_test, n_test, seed_axis)
-    m.update({f"test_{k}": v for k, v in test.items()})
-    return runner.replace(key=key), m

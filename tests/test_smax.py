@@ -422,43 +422,54 @@ def test_trainer_rejects_unsupported_config(env3m):
         sequence.build_trainer(cfg, env3m, sequence.LoopSettings())
 
 
-def test_smax_metrics_tell_divergence_from_not_learning_yet(env3m):
-    """``train_chunk`` reports NaN means only when nothing learned (updates 0, nonfinite 0),
-    and counts updates whose loss was not finite when it diverges."""
-    small = dict(replay__batch_size=2)
-    settings = sequence.LoopSettings(n_envs=1, capacity=8)
-    waiting = sequence.build_trainer(preset("qrainbow", task="smac", **small), env3m, settings)
-    _, m = jax.jit(partial(sequence.train_chunk, waiting, n_iters=1))(
-        sequence.init_runner(waiting, jax.random.key(0))
+def _member_chunks(learner, steps: int, fields: dict, keys, n: int, **hp_overrides):
+    """``n`` iterations of the CLI's SMAX trainer (``smax_backend``) for each key, vmapped as
+    the program does. -> (runners, metrics [members, n])."""
+    from experiments import smax_backend as sb
+    from experiments.program import MEMBER_AXIS
+    from qrainbow_jax.learner import HyperParams
+
+    env, _ = sb.make_env("smax:3m", {})
+    train = sb.make_train(learner, {"total_decisions": steps, **fields})
+    tr = sb.build_trainer(env, None, learner, train)
+    hp = HyperParams.from_config(learner, **hp_overrides)
+
+    def one(key):
+        return tr.run_chunk(tr.init(key, hp), n)
+
+    return jax.jit(jax.vmap(one, axis_name=MEMBER_AXIS))(keys)
+
+
+def test_smax_metrics_tell_divergence_from_not_learning_yet():
+    """An iteration that took no update reports no loss (NaN) and no divergence; an update
+    whose loss is not finite is flagged (the loop then stops the run with exit code 3)."""
+    learner = preset("qrainbow", task="smac", replay__batch_size=2)
+    keys = jax.random.split(jax.random.key(0), 2)
+    fields = {"n_envs": 1, "capacity": 8}
+    _, m = _member_chunks(learner, 10_000, fields, keys, 4, lr=1e30)
+    learned = np.asarray(m["n_updates"]) > 0
+    assert (~learned[:, 0]).all() and learned[:, 1:].all()  # one episode: no batch of 2 yet
+    assert (
+        np.isnan(np.asarray(m["loss"])[:, 0]).all() and not np.asarray(m["nonfinite"])[:, 0].any()
     )
-    assert float(m["updates"]) == 0 and float(m["nonfinite_updates"]) == 0
-    assert np.isnan(float(m["loss"]))
-    wild = sequence.build_trainer(
-        preset("qrainbow", task="smac", lr=1e30, **small), env3m, settings
-    )
-    _, m = jax.jit(partial(sequence.train_chunk, wild, n_iters=4))(
-        sequence.init_runner(wild, jax.random.key(0))
-    )
-    assert float(m["updates"]) == 3  # the first iteration only fills the batch
-    assert float(m["nonfinite_updates"]) >= 1
+    assert np.asarray(m["nonfinite"])[:, 1:].any(axis=1).all()
 
 
 # ------------------------------------------------------------------------------ slow
 
 
 @pytest.mark.slow
-def test_vmap_seeds_match_separate_runs(env3m):
-    """Test 28 of docs/algorithm.md §10 (whole loop): seed k inside jit(vmap(train)) equals
-    jit(train) with seed k."""
-    cfg = preset("qrainbow", task="smac", replay__batch_size=4)
-    tr = sequence.build_trainer(cfg, env3m, sequence.LoopSettings(n_envs=4, capacity=16))
+def test_vmap_seeds_match_separate_runs():
+    """Test 28 of docs/algorithm.md §10 (whole loop): member k of a vmapped program equals a
+    program of that member alone."""
+    learner = preset("qrainbow", task="smac", replay__batch_size=4)
     keys = jax.random.split(jax.random.key(3), 2)
-    run = partial(sequence.train_chunk, tr, n_iters=3)
-    both, _ = jax.jit(jax.vmap(lambda k: run(sequence.init_runner(tr, k))))(keys)
-    solo, _ = jax.jit(lambda k: run(sequence.init_runner(tr, k)))(keys[1])
-    leaves = jax.tree.leaves(both.params), jax.tree.leaves(solo.params)
+    fields = {"n_envs": 4, "capacity": 16}
+    both, _ = _member_chunks(learner, 10_000, fields, keys, 3)
+    solo, _ = _member_chunks(learner, 10_000, fields, keys[1:], 3)
+    leaves = jax.tree.leaves(both.inner.params), jax.tree.leaves(solo.inner.params)
     for x, y in zip(*leaves, strict=True):
-        np.testing.assert_allclose(x[1], y, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(x[1], y[0], rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.slow
@@ -467,18 +478,25 @@ def test_qrainbow_beats_random_on_3m(env3m):
 
     40k steps were not enough (test return 0.45 against random's 0.20, no wins); in a run of
     this configuration tested every 20k steps, one of the two seeds started winning at 80k."""
-    cfg = preset("qrainbow", task="smac", replay__batch_size=32, target_period=50)
-    settings = sequence.LoopSettings(n_envs=8, capacity=2000, epsilon_anneal_steps=20_000)
-    tr = sequence.build_trainer(cfg, env3m, settings)
+    from experiments import smax_backend as sb
+    from experiments.program import MEMBER_AXIS
+
+    learner = preset("qrainbow", task="smac", replay__batch_size=32, target_period=50)
+    fields = {"n_envs": 8, "capacity": 2000, "epsilon_anneal_steps": 20_000}
     keys = jax.random.split(jax.random.key(11), 2)
-    train = jax.jit(jax.vmap(partial(sequence.train_and_evaluate, tr, n_test=32), (0, None)))
-    runner = jax.vmap(partial(sequence.init_runner, tr))(keys)
-    runner, m = train(runner, np.int32(120_000))
-    params0 = jax.tree.map(lambda x: x[0], runner.params)  # ε = 1 ignores them; shapes only
-    rand = jax.jit(lambda k: sequence.collect(tr, params0, k, 1.0, 64))(keys[0])
+    # 120k env steps at about 8 × 50 per iteration: 300 iterations, then the greedy test
+    runners, _ = _member_chunks(learner, 120_000, fields, keys, 300)
+    env, _ = sb.make_env("smax:3m", {})
+    train = sb.make_train(learner, {"total_decisions": 120_000, **fields})
+    tr = sb.build_trainer(env, None, learner, train)
+    test = jax.jit(jax.vmap(lambda r, k: tr.evaluate(r, k, 32), axis_name=MEMBER_AXIS))
+    m = test(runners, jax.random.split(jax.random.key(12), 2))
+    assert int(np.min(np.asarray(runners.inner.env_steps))) >= 100_000
+    params0 = jax.tree.map(lambda x: x[0], runners.inner.params)  # ε = 1 ignores them
+    rand = jax.jit(lambda k: sequence.collect(tr.seq, params0, k, 1.0, 64))(keys[0])
     random_return = float(jnp.mean(jnp.sum(rand.reward, -1)))
-    assert float(np.mean(m["test_return"])) > random_return + 0.3, (m, random_return)
-    assert float(np.mean(m["test_win_rate"])) > float(np.mean(rand.won)) + 0.2
+    assert float(np.mean(m["return"])) > random_return + 0.3, (m, random_return)
+    assert float(np.mean(m["won"])) > float(np.mean(rand.won)) + 0.2
 
 
 # ------------------------------------------------------------------------------ bounded inputs

@@ -567,10 +567,13 @@ def test_gridworld_smoke(busy_obs):
     cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, busy_obs=busy_obs))
     team, mixer = T.build_networks(cfg.learner, env.robot_types, env.n_action_channels)
     tr = T.make_trainer(cfg, env, env.default_params, team, mixer)
-    keys, hps = T.make_runs(jax.random.key(0), [tr.default_hparams()], 1)
+    # a second run with lr = 1e30 in the same program: its loss overflows and it is flagged
+    settings = [tr.default_hparams(), tr.default_hparams(lr=1e30)]
+    keys, hps = T.make_runs(jax.random.key(0), settings, 1)
     runner, m = tr.jit_run_chunk(tr.jit_init(keys, hps), 6)
-    assert int(m.updates[0, -1]) > 0 and np.isfinite(np.asarray(m.loss)).all()
+    assert int(m.updates[0, -1]) > 0 and np.isfinite(np.asarray(m.loss[0])).all()
     assert not bool(runner.nonfinite[0])
+    assert bool(runner.nonfinite[1]) and np.asarray(m.nonfinite[1]).any()
     items = runner.buffer.items
     assert items.obs.shape[2:] == (4, 8, 8, env.n_obs_channels)
     if busy_obs == "current":  # an undone agent's next_act is its act in the env's next record

@@ -47,7 +47,8 @@ format: $(STAMP)
 	$(PY) -m ruff check --fix .
 
 # Environment, learner, end-to-end training and SMAX throughput (results in benchmarks/results/,
-# tables: make report). About an hour on 2 cores; bench-train / bench-smax run one part.
+# tables: make report writes docs/results.md). About an hour on 2 cores; bench-train /
+# bench-smax run one part.
 bench: $(STAMP)
 	$(PY) -m benchmarks.env_bench
 	$(PY) -m benchmarks.learner_bench
@@ -63,7 +64,7 @@ bench-smax: $(STAMP)
 	$(PY) -m benchmarks.smax_bench
 
 report: $(STAMP)
-	$(PY) -m benchmarks.report
+	$(PY) -m benchmarks.report --write docs/results.md
 
 # The main job: Qrainbow on 4R-SmallEmpty, one seed, then a 20-episode evaluation beside the
 # random and scripted policies, recorded in benchmarks/results/make_train.json. 4R-SmallEmpty is

@@ -332,7 +332,9 @@ def markdown(result: dict[str, Any]) -> str:
             s = r["summary"][m]
             lo, hi = s["ci95"]
             cells.append(f"{s['mean']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]")
-        lines.append(f"| {algo} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
+        sets = r.get("config", {}).get("set", {})
+        label = algo + (f" ({', '.join(f'{k}={v}' for k, v in sets.items())})" if sets else "")
+        lines.append(f"| {label} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
     for name, b in result["baselines"].items():
         cells = [f"{b[m]['mean']:.1f} ± {b[m]['std']:.1f}" for m in names]
         lines.append(f"| {name} | – | " + " | ".join(cells) + " |")
@@ -404,6 +406,38 @@ def config_differences(stored: Any, want: Any, prefix: str = "") -> tuple[list[s
     return changed, added
 
 
+def record_differences(
+    args: argparse.Namespace, algo: str, record: dict[str, Any]
+) -> tuple[list[str], list[str], list[str]]:
+    """(fields that differ from what the present code runs, fields added since, fields read as
+    today's) of a stored algorithm's configuration (see :func:`kept_results`)."""
+    stored = dict(record.get("config", {}))
+    sets = [f"{k}={v}" for k, v in stored.get("set", {}).items()]
+    want = expected_config(args, algo, sets)
+    # removed fields (never read) and renamed aliases: what ran is the same
+    upgraded: list[str] = []
+    if isinstance(stored.get("learner"), dict):
+        stored["learner"], upgraded = upgrade_stored(stored["learner"])
+    changed, added = config_differences(stored, want)
+    return changed, added, upgraded
+
+
+def stale_fields(result: dict[str, Any], algo: str) -> list[str]:
+    """The configuration fields of ``result``'s ``algo`` that the present code would run
+    differently (empty: the stored figures are what a rerun would measure, up to noise)."""
+    record = result["algos"][algo]
+    args = argparse.Namespace(
+        scenario=result["scenario"],
+        seeds=len(record["seeds"]),
+        seed=min(record["seeds"]),
+        steps=result["decisions"],
+        eval_episodes=result["episodes"],
+        eval_every=result.get("eval_every", tasks.report_for(result["scenario"]).eval_every),
+        chunk=None,
+    )
+    return record_differences(args, algo, record)[0]
+
+
 def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dict[str, Any]]:
     """The algorithms of an earlier ``OUT.json`` (not in ``skip``) that match this comparison.
 
@@ -428,13 +462,7 @@ def kept_results(args: argparse.Namespace, skip: Sequence[str]) -> dict[str, dic
         if diff:
             print(f"{algo}: dropped from {path}: {', '.join(diff)}", file=sys.stderr)
             continue
-        stored = dict(record.get("config", {}))
-        sets = [f"{k}={v}" for k, v in stored.get("set", {}).items()]
-        want = expected_config(args, algo, sets)
-        upgraded = []  # removed fields (never read) and renamed aliases: what ran is the same
-        if isinstance(stored.get("learner"), dict):
-            stored["learner"], upgraded = upgrade_stored(stored["learner"])
-        changed, added = config_differences(stored, want)
+        changed, added, upgraded = record_differences(args, algo, record)
         if changed:
             print(
                 f"{algo}: dropped from {path}: {', '.join(changed)} differ from what the present "

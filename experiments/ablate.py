@@ -40,7 +40,6 @@ Exit codes: 0 done, 2 bad options (nothing written), else the training run's cod
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -99,18 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--task", default="4R-SmallEmpty", help="a grid-world scenario or smax:<map> (%(default)s)"
     )
-    p.add_argument("--seeds", type=int, default=5, help="seeds per variant (default: 5)")
-    p.add_argument("--seed", type=int, default=0, help="first seed value (default: 0)")
-    p.add_argument(
-        "--steps", type=int, default=24_000, help="robot decisions (SMAX: env steps) per seed"
-    )
-    p.add_argument(
-        "--eval-episodes",
-        type=int,
-        default=None,
-        help="final greedy episodes per seed (default: 20; 32 on SMAX)",
-    )
-    p.add_argument("--chunk", type=int, default=None, help="iterations per compiled chunk")
+    compare.add_budget_options(p, steps=24_000)
     p.add_argument(
         "--variants",
         default=None,
@@ -221,23 +209,6 @@ def _check_variant_dir(root: Path, args: argparse.Namespace, name: str) -> None:
         )
 
 
-def run_variant(args: argparse.Namespace, name: str, root: Path) -> int:
-    """Train (or resume) one variant's run directory; 0 once it has finished."""
-    from experiments import train
-
-    status = rdir.RunDir(root).status
-    if status.is_file() and json.loads(status.read_text()).get("state") == "finished":
-        print(f"{name}: {root} has finished; reading it", file=sys.stderr)
-        return 0
-    if (root / "config.json").is_file():
-        print(f"{name}: resuming {root}", file=sys.stderr)
-        return train.main(["--resume", str(root)])
-    print(f"{name}: training in {root}", file=sys.stderr)
-    return train.main(
-        compare.train_argv(_as_compare_args(args), BASE_PRESET, variants_for(args.task)[name], root)
-    )
-
-
 # --------------------------------------------------------------------------------------------
 # writing
 
@@ -339,22 +310,9 @@ def write_results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str,
 
 def _validate(args: argparse.Namespace) -> tuple[list[str], Path]:
     try:
-        tasks.check_scenario(args.task)
-    except ValueError as e:
-        raise AblateError(f"--task: {e}") from None
-    if args.eval_episodes is None:
-        args.eval_episodes = tasks.report_for(args.task).eval_episodes
-    problem = st.below_minimum(
-        (
-            ("--seeds", args.seeds, 2),
-            ("--seed", args.seed, 0),
-            ("--steps", args.steps, 1),
-            ("--eval-episodes", args.eval_episodes, 1),
-            ("--chunk", args.chunk if args.chunk is not None else 1, 1),
-        )
-    )
-    if problem:
-        raise AblateError(problem)
+        compare.check_budget(args, "--task", args.task, min_seeds=2)  # IQM needs two seeds
+    except compare.CompareError as e:
+        raise AblateError(str(e)) from None
     names = _parse_variants(args.variants or ",".join(variants_for(args.task)), args.task)
     runs = args.runs or Path("runs") / f"ablate_{args.task}_{args.steps}"
     args.out = args.out or Path("benchmarks/results") / f"ablation_{args.task}"
@@ -365,27 +323,18 @@ def _validate(args: argparse.Namespace) -> tuple[list[str], Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as e:
-        return int(e.code or 0)
+    args = st.parse_cli(build_parser(), argv)
+    if isinstance(args, int):  # --help (0) or a bad option (2)
+        return args
     try:
         names, runs = _validate(args)
     except AblateError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_OPTIONS
-    done: dict[str, Path] = {}
-    for name in names:
-        code = run_variant(args, name, runs / name)
-        if code != 0:
-            print(f"error: {name} stopped with exit code {code}; rerun to resume", file=sys.stderr)
-            return code
-        done[name] = runs / name
-        write_results(args, done)
-        print(f"{name}: results in {args.out}.{{json,md,png}}", file=sys.stderr)
-    print(args.out.with_suffix(".md").read_text())
-    return 0
+    sets = variants_for(args.task)
+    plan = [(n, BASE_PRESET, sets[n], runs / n) for n in names]
+    both = argparse.Namespace(**{**vars(args), **vars(_as_compare_args(args))})
+    return compare.run_all(both, plan, write_results)
 
 
 if __name__ == "__main__":

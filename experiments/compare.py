@@ -35,7 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,17 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--algos", default="qrainbow,iql_sim", help="comma-separated presets (default: %(default)s)"
     )
-    p.add_argument("--seeds", type=int, default=5, help="seeds per algorithm (default: 5)")
-    p.add_argument("--seed", type=int, default=0, help="first seed value (default: 0)")
-    p.add_argument(
-        "--steps", type=int, default=160_000, help="robot decisions per seed (default: 160000)"
-    )
-    p.add_argument(
-        "--eval-episodes",
-        type=int,
-        default=None,
-        help="greedy episodes per evaluation and seed (default: 20; 32 on SMAX)",
-    )
+    add_budget_options(p, steps=160_000)
     p.add_argument(
         "--eval-every",
         type=int,
@@ -87,16 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         "on the grid world, whose curves are the training episodes'; 2 on SMAX, whose curves "
         "are the test win rates)",
     )
-    p.add_argument(
-        "--chunk", type=int, default=None, help="iterations per compiled chunk (train's default)"
-    )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="[ALGO:]KEY=VALUE",
-        help="a training override for every algorithm, or for ALGO only; repeatable",
-    )
+    add_set_option(p)
     p.add_argument(
         "--runs",
         type=Path,
@@ -112,8 +93,63 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def add_set_option(p: argparse.ArgumentParser) -> None:
+    """``--set [ALGO:]KEY=VALUE`` (repeatable): training overrides, for one algorithm or all."""
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="[ALGO:]KEY=VALUE",
+        help="a training override for every algorithm, or for ALGO only; repeatable",
+    )
+
+
+def add_budget_options(p: argparse.ArgumentParser, steps: int) -> None:
+    """``--seeds``, ``--seed``, ``--steps``, ``--eval-episodes``, ``--chunk``: every run's budget
+    (the options this command shares with ``experiments.ablate``)."""
+    p.add_argument("--seeds", type=int, default=5, help="seeds per run (default: 5)")
+    p.add_argument("--seed", type=int, default=0, help="first seed value (default: 0)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=steps,
+        help="robot decisions (SMAX: env steps) per seed (default: %(default)s)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help="greedy episodes per evaluation and seed (default: 20; 32 on SMAX)",
+    )
+    p.add_argument(
+        "--chunk", type=int, default=None, help="iterations per compiled chunk (train's default)"
+    )
+
+
 class CompareError(ValueError):
     """A bad option; the message names the value and the allowed ones."""
+
+
+def check_budget(args: argparse.Namespace, flag: str, scenario: str, min_seeds: int) -> None:
+    """CompareError unless ``scenario`` trains and the budget options are in range; fills in
+    the task's default ``--eval-episodes``."""
+    try:
+        tasks.check_scenario(scenario)
+    except ValueError as e:
+        raise CompareError(f"{flag}: {e}") from None
+    if args.eval_episodes is None:
+        args.eval_episodes = tasks.report_for(scenario).eval_episodes
+    problem = st.below_minimum(
+        (
+            ("--seeds", args.seeds, min_seeds),
+            ("--seed", args.seed, 0),
+            ("--steps", args.steps, 1),
+            ("--eval-episodes", args.eval_episodes, 1),
+            ("--chunk", args.chunk if args.chunk is not None else 1, 1),
+        )
+    )
+    if problem:
+        raise CompareError(problem)
 
 
 def _parse_algos(text: str, scenario: str) -> list[str]:
@@ -181,19 +217,43 @@ def check_same_run(root: Path, args: argparse.Namespace, algo: str) -> None:
         raise CompareError(f"{root} holds another run ({text}); choose another --runs")
 
 
-def run_algo(args: argparse.Namespace, algo: str, sets: Sequence[str], root: Path) -> int:
-    """Train (or resume) one algorithm's run directory; 0 once it has finished."""
+def run_algo(
+    args: argparse.Namespace, algo: str, sets: Sequence[str], root: Path, label: str = ""
+) -> int:
+    """Train (or resume) one run directory of ``algo`` with ``sets``; 0 once it has finished.
+    ``label`` names it in the messages (default: the algorithm)."""
     from experiments import train
 
+    label = label or algo
     status = rdir.RunDir(root).status
     if status.is_file() and json.loads(status.read_text()).get("state") == "finished":
-        print(f"{algo}: {root} has finished; reading it", file=sys.stderr)
+        print(f"{label}: {root} has finished; reading it", file=sys.stderr)
         return 0
     if (root / "config.json").is_file():
-        print(f"{algo}: resuming {root}", file=sys.stderr)
+        print(f"{label}: resuming {root}", file=sys.stderr)
         return train.main(["--resume", str(root)])
-    print(f"{algo}: training in {root}", file=sys.stderr)
+    print(f"{label}: training in {root}", file=sys.stderr)
     return train.main(train_argv(args, algo, sets, root))
+
+
+def run_all(
+    args: argparse.Namespace,
+    runs: Sequence[tuple[str, str, Sequence[str], Path]],
+    write: Callable[[argparse.Namespace, dict[str, Path]], Any],
+) -> int:
+    """Each (label, algo, sets, root) of ``runs`` in turn, then ``write(args, finished)``
+    after every one, so the results grow as runs finish; the first failing run's exit code."""
+    done: dict[str, Path] = {}
+    for label, algo, sets, root in runs:
+        code = run_algo(args, algo, sets, root, label)
+        if code != 0:
+            print(f"error: {label} stopped with exit code {code}; rerun to resume", file=sys.stderr)
+            return code
+        done[label] = root
+        write(args, done)
+        print(f"{label}: results in {args.out}.{{json,md,png}}", file=sys.stderr)
+    print(args.out.with_suffix(".md").read_text())
+    return 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -503,27 +563,11 @@ def write_results(args: argparse.Namespace, roots: dict[str, Path]) -> dict[str,
 
 
 def _validate(args: argparse.Namespace) -> tuple[list[str], dict[str, list[str]], Path]:
-    try:
-        tasks.check_scenario(args.scenario)
-    except ValueError as e:
-        raise CompareError(f"--scenario: {e}") from None
-    task = tasks.report_for(args.scenario)
-    if args.eval_episodes is None:
-        args.eval_episodes = task.eval_episodes
+    check_budget(args, "--scenario", args.scenario, min_seeds=1)
     if args.eval_every is None:
-        args.eval_every = task.eval_every
-    problem = st.below_minimum(
-        (
-            ("--seeds", args.seeds, 1),
-            ("--seed", args.seed, 0),
-            ("--steps", args.steps, 1),
-            ("--eval-episodes", args.eval_episodes, 1),
-            ("--eval-every", args.eval_every, 0),
-            ("--chunk", args.chunk if args.chunk is not None else 1, 1),
-        )
-    )
-    if problem:
-        raise CompareError(problem)
+        args.eval_every = tasks.report_for(args.scenario).eval_every
+    if args.eval_every < 0:
+        raise CompareError(f"--eval-every={args.eval_every}: must be an integer >= 0")
     algos = _parse_algos(args.algos, args.scenario)
     sets = _parse_sets(args.set, algos)
     runs = args.runs or Path("runs") / f"compare_{args.scenario}_{args.steps}"
@@ -534,28 +578,15 @@ def _validate(args: argparse.Namespace) -> tuple[list[str], dict[str, list[str]]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as e:
-        return int(e.code or 0)
+    args = st.parse_cli(build_parser(), argv)
+    if isinstance(args, int):  # --help (0) or a bad option (2)
+        return args
     try:
         algos, sets, runs = _validate(args)
     except CompareError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_OPTIONS
-    done: dict[str, Path] = {}
-    for algo in algos:
-        root = runs / algo
-        code = run_algo(args, algo, sets[algo], root)
-        if code != 0:
-            print(f"error: {algo} stopped with exit code {code}; rerun to resume", file=sys.stderr)
-            return code
-        done[algo] = root
-        write_results(args, done)
-        print(f"{algo}: results in {args.out}.{{json,md,png}}", file=sys.stderr)
-    print(args.out.with_suffix(".md").read_text())
-    return 0
+    return run_all(args, [(a, a, sets[a], runs / a) for a in algos], write_results)
 
 
 if __name__ == "__main__":

@@ -77,6 +77,15 @@ class ConfigError(ValueError):
     """A bad option value; the message names it and the allowed values."""
 
 
+def parse_cli(parser: Any, argv: Sequence[str] | None) -> Any:
+    """The parsed options, or argparse's exit code as an ``int`` (0 after ``--help``, 2 for a
+    bad option) for a ``main`` that returns its code instead of exiting."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as e:
+        return int(e.code or 0)
+
+
 def option_defaults(backend: Any) -> dict[str, Any]:
     """The defaults of ``OPTIONS`` with the backend's own (``backend.OPTION_DEFAULTS``)."""
     return {n: d for n, (d, _) in OPTIONS.items()} | dict(getattr(backend, "OPTION_DEFAULTS", {}))

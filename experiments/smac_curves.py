@@ -78,13 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (default, text) in DEFAULTS.items():
         flag = "--" + name.replace("_", "-")
         p.add_argument(flag, type=int, default=None, help=f"{text} (default: {default})")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="[ALGO:]KEY=VALUE",
-        help="a training override for every algorithm, or for ALGO only; repeatable",
-    )
+    compare.add_set_option(p)
     p.add_argument(
         "--runs", type=Path, default=Path("runs/smax"), help="run directories (%(default)s)"
     )
@@ -150,13 +144,15 @@ def table(results: dict[str, dict]) -> str:
         cols = [f"{m} ({paper.SMAC_STAND_IN.get(m, m)})" for m in maps]
         return [f"| {what} | " + " | ".join(cols) + " |", "|---|" + "---|" * len(maps)]
 
-    lines = header("test win rate")
-    for a in algos:
-        cells = []
-        for m in maps:
-            rec = results[m]["algos"].get(a)
-            cells.append(_cell(rec["win_rate"], 2) if rec else "–")
-        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    def rows(metric: str) -> list[str]:
+        out = []
+        for a in algos:
+            recs = [results[m]["algos"].get(a) for m in maps]
+            cells = [_cell(r[metric], 2) if r else "–" for r in recs]
+            out.append(f"| {a} | " + " | ".join(cells) + " |")
+        return out
+
+    lines = header("test win rate") + rows("win_rate")
     for method in paper.SMAC_WIN_RATE:
         cells = [
             f"{p['win_rate']:.2f}"
@@ -165,13 +161,7 @@ def table(results: dict[str, dict]) -> str:
             for m in maps
         ]
         lines.append(f"| paper: {paper.SMAC_NAMES[method]} | " + " | ".join(cells) + " |")
-    lines += ["", *header("test return")]
-    for a in algos:
-        cells = []
-        for m in maps:
-            rec = results[m]["algos"].get(a)
-            cells.append(_cell(rec["return"], 2) if rec else "–")
-        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    lines += ["", *header("test return"), *rows("return")]
     budget = {(r["decisions"], r["episodes"]) for r in results.values()}
     steps = ", ".join(f"{d} env steps per seed, {e} test episodes" for d, e in sorted(budget))
     intro = (

@@ -416,11 +416,9 @@ def run_worker(args, search: ss.SearchFile, resolved: dict, backend: Any, out: P
 
 
 def main(argv: Sequence[str] | None = None, backend: Any = None) -> int:
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as e:
-        return int(e.code or 0)
+    args = st.parse_cli(build_parser(), argv)
+    if isinstance(args, int):  # --help (0) or a bad option (2)
+        return args
     from experiments.train import enable_compilation_cache, load_backend
 
     enable_compilation_cache()

@@ -265,11 +265,9 @@ def main(
         sweepable = tuple((backend or load_backend()).SWEEPABLE)
     except (ImportError, ValueError, AttributeError):
         sweepable = ()
-    parser = build_parser(sweepable)
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as e:  # --help (0) or an argparse error (2)
-        return int(e.code or 0)
+    args = st.parse_cli(build_parser(sweepable), argv)
+    if isinstance(args, int):  # --help (0) or a bad option (2)
+        return args
     enable_compilation_cache()
     try:
         backend = backend or load_backend(scenario_of(args))

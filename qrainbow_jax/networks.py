@@ -251,8 +251,8 @@ def _vector_head(module) -> VectorQHead:
     )
 
 
-class MLPAgent(nn.Module):
-    """Feed-forward vector agent: Dense 64 → ReLU → Dense 64 → ReLU → (dueling) head."""
+class _VectorAgent(nn.Module):
+    """The fields of the vector agents: actions, width and the head's switches."""
 
     n_actions: int
     hidden_dim: int = 64
@@ -260,6 +260,10 @@ class MLPAgent(nn.Module):
     noisy: bool = False
     sigma0: float = 0.5
     n_quantiles: int | None = None
+
+
+class MLPAgent(_VectorAgent):
+    """Feed-forward vector agent: Dense 64 → ReLU → Dense 64 → ReLU → (dueling) head."""
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool = True):
@@ -269,15 +273,9 @@ class MLPAgent(nn.Module):
         return _vector_head(self)(h, deterministic), h
 
 
-class GRUAgent(nn.Module):
+class GRUAgent(_VectorAgent):
     """PyMARL RNN agent: Dense 64 → ReLU → GRUCell 64 → (dueling) head."""
 
-    n_actions: int
-    hidden_dim: int = 64
-    dueling: bool = True
-    noisy: bool = False
-    sigma0: float = 0.5
-    n_quantiles: int | None = None
     recurrent: ClassVar[bool] = True
 
     @nn.compact

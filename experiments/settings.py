@@ -480,3 +480,48 @@ def setting_label(setting: Mapping[str, Any]) -> str:
     if not setting:
         return "default"
     return ",".join(f"{k.split('.', 1)[-1]}={v}" for k, v in setting.items())
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if value is None:
+        return '"none"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return json.dumps(str(value))
+
+
+def _flat(prefix: str, table: Mapping[str, Any]) -> list[tuple[str, Any]]:
+    out = []
+    for key, value in table.items():
+        if isinstance(value, Mapping):
+            out += _flat(f"{prefix}{key}.", value)
+        else:
+            out.append((f"{prefix}{key}", value))
+    return out
+
+
+def as_toml(resolved: Mapping[str, Any], backend: Any, header: str = "") -> str:
+    """A ``--config`` file that spells out every value of a resolved configuration: the
+    options, and in ``[set]`` every learner and trainer field (the fields the CLI's own
+    options set excepted) and the env overrides. Reading it back resolves to the same
+    configuration."""
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    lines += [f"{name} = {_toml_value(resolved[name])}" for name in OPTIONS]
+    owned = set(getattr(backend, "CLI_OWNED", {}))
+    swept = set(resolved["settings"][0]) if resolved["settings"] else set()
+    learner = _flat("learner.", resolved["learner"])
+    train = [(k, v) for k, v in _flat("train.", resolved["train"]) if k[6:] not in owned]
+    env = _flat("env.", resolved["env"])
+    lines += ["", "[set]"]
+    pairs = [(k, v) for k, v in learner + train + env if k not in swept]
+    lines += [f'"{key}" = {_toml_value(value)}' for key, value in pairs]
+    if swept:
+        lines += ["", "[sweep]"]
+        for key in resolved["settings"][0]:
+            values = list(dict.fromkeys(setting[key] for setting in resolved["settings"]))
+            lines.append(f'"{key}" = {_toml_value(values)}')
+    return "\n".join(lines) + "\n"

@@ -84,6 +84,12 @@ def build_parser(sweepable: Sequence[str] = ()) -> argparse.ArgumentParser:
         help="replace an existing run directory (default: refuse)",
     )
     p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the resolved configuration as a --config TOML file that spells out every "
+        "value, and exit without training (default: off)",
+    )
+    p.add_argument(
         "--no-progress",
         action="store_true",
         help="no progress output (default: a bar when stderr is a terminal, else one line per "
@@ -203,12 +209,17 @@ def versions() -> dict[str, Any]:
     return out
 
 
-def _resolve_new(args: argparse.Namespace, backend: Any) -> tuple[dict[str, Any], Path]:
+def _resolve_options(args: argparse.Namespace, backend: Any) -> dict[str, Any]:
+    """The configuration the options and ``--config`` file resolve to (nothing written)."""
     file_data = st.load_config_file(args.config) if args.config else None
     cli = {name: getattr(args, name) for name in st.OPTIONS}
     cli["set"] = st.parse_assignments(args.set, "--set")
     cli["sweep"] = st.parse_assignments(args.sweep, "--sweep")
-    resolved = st.resolve(cli, file_data, backend)
+    return st.resolve(cli, file_data, backend)
+
+
+def _resolve_new(args: argparse.Namespace, backend: Any) -> tuple[dict[str, Any], Path]:
+    resolved = _resolve_options(args, backend)
     out = args.out or rdir.default_root(resolved["scenario"], resolved["algo"])
     rdir.check_new(out, args.overwrite)
     return resolved, out
@@ -271,6 +282,9 @@ def main(
     enable_compilation_cache()
     try:
         backend = backend or load_backend(scenario_of(args))
+        if args.print_config:
+            print(st.as_toml(_resolve_options(args, backend), backend), end="")
+            return 0
         if args.resume is not None:
             resolved = _resolve_resume(args, backend)
             root, resume = args.resume, True

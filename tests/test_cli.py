@@ -286,3 +286,35 @@ def test_curves_keep_the_tail_of_runs_that_went_on():
     mean, lo, hi = lu.t_interval(ys)
     np.testing.assert_array_equal(mean, [2.0, 2.0, 5.0])
     assert lo[0] < 2.0 < hi[0] and lo[1] == hi[1] == 2.0 and lo[2] == hi[2] == 5.0
+
+
+# ------------------------------------------------------------------ spelled-out configurations
+
+_CONFIGS = Path(__file__).parents[1] / "experiments" / "configs"
+_FULL = ("make_train", "reference_qrainbow", "reference_iql_sim", "smax_3m_qrainbow")
+
+
+@pytest.mark.parametrize("name", _FULL)
+def test_a_spelled_out_config_is_what_its_command_resolves_to_today(name, capsys):
+    """Each file holds every value a run of its command uses (its third line); when a default
+    changes, regenerate it with that command."""
+    import shlex
+
+    text = (_CONFIGS / f"{name}.toml").read_text()
+    head, body = text.split("\nscenario = ", 1)
+    command = head.splitlines()[2].removeprefix("#   python -m experiments.train ")
+    capsys.readouterr()
+    assert cli.main(shlex.split(command)) == 0
+    assert capsys.readouterr().out == "scenario = " + body
+
+
+def test_print_config_reads_back_to_the_same_configuration(tmp_path, capsys):
+    argv = ["--scenario", "4R-SmallEmpty", "--steps", "500", "--set", "lr=1e-3", "--sweep"]
+    assert cli.main([*argv, "gamma=0.9,0.99", "--print-config"]) == 0
+    printed = capsys.readouterr().out
+    assert '"learner.lr" = 0.001' in printed and '"learner.gamma" = [0.9, 0.99]' in printed
+    path = tmp_path / "run.toml"
+    path.write_text(printed)
+    assert cli.main(["--config", str(path), "--print-config"]) == 0
+    assert capsys.readouterr().out == printed
+    assert not any(tmp_path.glob("runs*"))

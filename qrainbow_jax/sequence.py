@@ -518,12 +518,13 @@ def _episode_step(trainer: Trainer, params, epsilon, carry, inp):
     hidden, q = agent_step(trainer, params["agents"], hidden, ob.obs, last, t == 0)
     n = trainer.env.n_agents
     decide = jnp.ones((n,), jnp.bool_)
-    a = acting.select_from_q(q, ob.avail, decide, jnp.zeros((n,), jnp.int32), epsilon, k_act)
-    env_state, ob2, out = trainer.env.step(k_env, env_state, a)
+    mask = ob.action_mask
+    a = acting.select_from_q(q, mask, decide, jnp.zeros((n,), jnp.int32), epsilon, k_act)
+    ob2, env_state, _, terminated, truncated, info = trainer.env.step_env(k_env, env_state, a)
     filled = ~done_before
-    rec = (ob, a, jnp.where(filled, out.reward, 0.0), out.terminated & filled, filled, t == 0)
-    rec = rec + (out.won & filled,)
-    return (env_state, ob2, hidden, a, done_before | out.done), rec
+    reward = jnp.where(filled, info["team_reward"], 0.0)
+    rec = (ob, a, reward, terminated & filled, filled, t == 0, info["won"] & filled)
+    return (env_state, ob2, hidden, a, done_before | terminated | truncated), rec
 
 
 def _chunk_len(limit: int, chunk: int) -> int:
@@ -561,7 +562,7 @@ def collect(
     n_chunks = t_max // length
     keys = jax.random.split(key, n_episodes)
     k_reset, k_steps = jax.vmap(jax.random.split, out_axes=1)(keys)
-    env_state, ob = jax.vmap(env.reset)(k_reset)
+    ob, env_state = jax.vmap(env.reset)(k_reset)
     step_keys = jax.vmap(lambda k: jax.random.split(k, t_max))(k_steps)  # [E, T]
     step_keys = jnp.swapaxes(step_keys, 0, 1).reshape(n_chunks, length, n_episodes)
     hidden = jnp.zeros((n_episodes, n, trainer.cfg.network.hidden_dim), jnp.float32)
@@ -602,7 +603,7 @@ def collect(
         obs=cat(obs_seq.obs, last_ob.obs),
         state=cat(obs_seq.state, last_ob.state),
         features=cat(obs_seq.features, last_ob.features),
-        avail=cat(obs_seq.avail, last_ob.avail),
+        avail=cat(obs_seq.action_mask, last_ob.action_mask),
         actions=acts,
         reward=rew,
         terminated=term,

@@ -9,11 +9,17 @@ step (``decide ≡ 1``) and every duration is 1.
 Public API (N allies, A = n_enemies + 5 actions, O obs size, S world-state size, U = 10)
 ------------------------------------------------------------------------------------------
 ``MAPS``: the SMAX maps the benchmark accepts. ``make_env(map_name) -> SmaxEnv`` (static).
-``SmaxEnv.reset(key) -> (env_state, SmaxObs)``; ``SmaxEnv.step(key, env_state, actions i32[N])
--> (env_state, SmaxObs, SmaxStepOut)``: no auto-reset (the episode loop of ``sequence.py``
-starts every episode from ``reset`` and masks the steps after the end).
-``SmaxObs``: obs f32[N, O], state f32[S], avail bool[N, A], alive bool[N], features f32[N, U]
-(each ally's own rows of the world state: Qatten's keys u_i, docs/algorithm.md §2.5).
+The grid world's signatures (``params`` is accepted and unused: SMAX has none, and
+``default_params`` is None):
+``SmaxEnv.reset(key, params) -> (SmaxObs, env_state)``;
+``SmaxEnv.step(key, env_state, actions i32[N], params) -> (obs, env_state, reward f32[N],
+terminated bool[], truncated bool[], info)`` with auto-reset (``info["final_observation"]``
+is the observation the episode ended on); ``step_env`` is the same step without the reset
+(the episode loop of ``sequence.py`` starts every episode from ``reset`` and masks the steps
+after the end). ``info``: ``won`` bool[] (all enemies dead and an ally alive: SMAX's
+won_battle rule), ``team_reward`` f32[] (the shared reward; ``reward`` is it per agent).
+``SmaxObs``: obs f32[N, O], state f32[S], action_mask bool[N, A], alive bool[N], features
+f32[N, U] (each ally's own rows of the world state: Qatten's keys u_i, docs/algorithm.md §2.5).
 
 Bounded inputs. The agents' observations are SMAX's (relative positions / sight range and
 movement in [-1, 1]; health, last attack and cooldown fractions, type bits in [0, 1]). The world
@@ -23,9 +29,7 @@ zero for a dead unit); then each unit's team (0 ally, 1 enemy) and type id / 5. 
 raw cooldown, which a unit that does not attack lowers by ``time_per_step`` every world tick
 without bound (about -50 after 100 steps), and map-unit positions (0–32): both grow the mixer's
 state terms and Qatten's logits far beyond the returns (SMAC's state is normalised too).
-``SmaxStepOut``: reward f32[] (team reward, shared), terminated bool[] (a side is wiped out),
-truncated bool[] (the 100-step limit without a wipe-out), won bool[] (all enemies dead and an
-ally alive: SMAX's won_battle rule), done bool[] = terminated | truncated.
+``terminated``: a side is wiped out; ``truncated``: the 100-step limit without a wipe-out.
 
 Dead agents: SMAX lets a dead unit take only action 4 (stop); ``alive`` is False and its world
 state rows are zero. Action layout: 0–3 move (N, E, S, W), 4 stop, 5.. attack enemy j.
@@ -62,20 +66,9 @@ class SmaxObs:
 
     obs: jax.Array
     state: jax.Array
-    avail: jax.Array
+    action_mask: jax.Array
     alive: jax.Array
     features: jax.Array
-
-
-@struct.dataclass
-class SmaxStepOut:
-    """Scalars of one transition: reward, terminated, truncated, won, done."""
-
-    reward: jax.Array
-    terminated: jax.Array
-    truncated: jax.Array
-    won: jax.Array
-    done: jax.Array
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -92,28 +85,49 @@ class SmaxEnv:
     episode_limit: int
     unit_dim: int = UNIT_DIM
 
-    def reset(self, key: jax.Array) -> tuple[Any, SmaxObs]:
-        """key -> (env_state, SmaxObs at t = 0)."""
-        obs, env_state = self.env.reset(key)
-        return env_state, self._observe(obs, env_state)
+    @property
+    def default_params(self) -> None:
+        """SMAX has no environment parameters (the grid world's signatures take them)."""
+        return None
 
-    def step(
-        self, key: jax.Array, env_state: Any, actions: jax.Array
-    ) -> tuple[Any, SmaxObs, SmaxStepOut]:
-        """One synchronous step of every ally. actions i32[N] -> (state', obs', out)."""
+    def reset(self, key: jax.Array, params: Any = None) -> tuple[SmaxObs, Any]:
+        """key -> (SmaxObs at t = 0, env_state)."""
+        obs, env_state = self.env.reset(key)
+        return self._observe(obs, env_state), env_state
+
+    def step_env(self, key: jax.Array, env_state: Any, actions: jax.Array, params: Any = None):
+        """One synchronous step of every ally, without the auto-reset. actions i32[N] ->
+        (obs', env_state', reward f32[N], terminated, truncated, info)."""
         acts = {a: actions[i] for i, a in enumerate(self.env.agents)}
         obs, env_state, rewards, _, _ = self.env.step_env(key, env_state, acts)
-        return env_state, self._observe(obs, env_state), self._outcome(env_state, rewards)
+        reward, terminated, truncated, won = self._outcome(env_state, rewards)
+        info = {"won": won, "team_reward": reward}
+        n = jnp.full((self.n_agents,), reward)
+        return self._observe(obs, env_state), env_state, n, terminated, truncated, info
+
+    def step(self, key: jax.Array, env_state: Any, actions: jax.Array, params: Any = None):
+        """``step_env``, then a fresh episode where this one ended (``key`` split for both)."""
+        k_step, k_reset = jax.random.split(key)
+        obs, env_state, reward, terminated, truncated, info = self.step_env(
+            k_step, env_state, actions
+        )
+        info["final_observation"] = obs
+        fresh_obs, fresh_state = self.reset(k_reset)
+        done = terminated | truncated
+        obs, env_state = jax.tree.map(
+            lambda a, b: jnp.where(done, a, b), (fresh_obs, fresh_state), (obs, env_state)
+        )
+        return obs, env_state, reward, terminated, truncated, info
 
     def _observe(self, obs: dict, env_state: Any) -> SmaxObs:
         agents = self.env.agents
         o = jnp.stack([obs[a] for a in agents]).astype(jnp.float32)
         avail_d = self.env.get_avail_actions(env_state)
-        avail = jnp.stack([avail_d[a] for a in agents]).astype(jnp.bool_)
+        action_mask = jnp.stack([avail_d[a] for a in agents]).astype(jnp.bool_)
         state = self._world_state(env_state.state)
         feats = state[: self.n_agents * self.unit_dim].reshape(self.n_agents, self.unit_dim)
         alive = env_state.state.unit_alive[: self.n_agents].astype(jnp.bool_)
-        return SmaxObs(o, state, avail, alive, feats)
+        return SmaxObs(o, state, action_mask, alive, feats)
 
     def _world_state(self, inner: Any) -> jax.Array:
         """f32[S] SMAX's world state with every entry in [0, 1] (module docstring)."""
@@ -134,7 +148,8 @@ class SmaxEnv:
         tail = [inner.unit_teams.astype(jnp.float32), types.astype(jnp.float32) / (n_types - 1)]
         return jnp.concatenate([units.reshape(-1), *tail])
 
-    def _outcome(self, env_state: Any, rewards: dict) -> SmaxStepOut:
+    def _outcome(self, env_state: Any, rewards: dict) -> tuple[jax.Array, ...]:
+        """(team reward f32[], terminated, truncated, won) of the step that led to env_state."""
         alive = env_state.state.unit_alive
         allies_dead = jnp.all(~alive[: self.n_agents])
         enemies_dead = jnp.all(~alive[self.n_agents :])
@@ -143,7 +158,7 @@ class SmaxEnv:
         truncated = done & ~terminated
         won = enemies_dead & ~allies_dead
         reward = rewards[self.env.agents[0]].astype(jnp.float32)
-        return SmaxStepOut(reward, terminated, truncated, won, done)
+        return reward, terminated, truncated, won
 
 
 def make_env(map_name: str, **env_kwargs: Any) -> SmaxEnv:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -24,10 +25,26 @@ def env3m() -> SmaxEnv:
     return make_env("3m")
 
 
+class _Out(NamedTuple):
+    """One step's outcome (the adapter's step_env tuple, without the observation and state)."""
+
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    won: jax.Array
+    done: jax.Array
+
+
+def _step(env: SmaxEnv, key, state, actions):
+    """``env.step_env`` (no auto-reset: a rollout runs on past the end, as the tests read it)."""
+    ob, state, _, term, trunc, info = env.step_env(key, state, actions)
+    return ob, state, _Out(info["team_reward"], term, trunc, info["won"], term | trunc)
+
+
 def _random_rollout(env: SmaxEnv, key, kill_enemies, n_steps: int):
     """Reset, optionally zero the enemies' health, then ``n_steps`` random available actions."""
     k_reset, k_steps = jax.random.split(key)
-    state, ob0 = env.reset(k_reset)
+    ob0, state = env.reset(k_reset)
     inner = state.state
     health = jnp.where(
         kill_enemies & (jnp.arange(inner.unit_health.shape[0]) >= env.n_agents),
@@ -39,9 +56,9 @@ def _random_rollout(env: SmaxEnv, key, kill_enemies, n_steps: int):
     def step(carry, k):
         st, ob = carry
         k_a, k_e = jax.random.split(k)
-        logits = jnp.where(ob.avail, 0.0, -jnp.inf)
+        logits = jnp.where(ob.action_mask, 0.0, -jnp.inf)
         a = jax.random.categorical(k_a, logits).astype(jnp.int32)
-        st, ob2, out = env.step(k_e, st, a)
+        ob2, st, out = _step(env, k_e, st, a)
         return (st, ob2), (ob2, out)
 
     _, (obs, outs) = jax.lax.scan(step, (state, ob0), jax.random.split(k_steps, n_steps))
@@ -62,7 +79,7 @@ def test_adapter_shapes(env3m, rollouts):
     assert (n, a, env3m.n_enemies) == (3, 8, 3)
     assert ob0.obs.shape == (4, n, env3m.obs_dim) and ob0.obs.dtype == np.float32
     assert ob0.state.shape == (4, env3m.state_dim)
-    assert ob0.avail.shape == (4, n, a) and ob0.avail.dtype == np.bool_
+    assert ob0.action_mask.shape == (4, n, a) and ob0.action_mask.dtype == np.bool_
     assert ob0.features.shape == (4, n, env3m.unit_dim)
     np.testing.assert_array_equal(ob0.features.reshape(4, -1), ob0.state[:, : n * env3m.unit_dim])
     assert obs.obs.shape == (4, env3m.episode_limit, n, env3m.obs_dim)
@@ -80,11 +97,11 @@ def test_dead_agents_and_unavailable_actions(rollouts, env3m):
     only_stop = np.zeros(env3m.n_actions, bool)
     only_stop[4] = True
     np.testing.assert_array_equal(
-        obs.avail[dead], np.broadcast_to(only_stop, obs.avail[dead].shape)
+        obs.action_mask[dead], np.broadcast_to(only_stop, obs.action_mask[dead].shape)
     )
     assert np.all(obs.features[dead] == 0.0)  # a dead unit's world-state rows are zero
     live = obs.alive
-    assert np.all(obs.avail[live][:, :5].sum(-1) >= 1)
+    assert np.all(obs.action_mask[live][:, :5].sum(-1) >= 1)
     # attack action 5 + j exactly where enemy j is alive and within the agent's attack range,
     # recomputed from the world state (health fraction, position / map size per unit row)
     n, m, u = env3m.n_agents, env3m.n_enemies, env3m.unit_dim
@@ -95,7 +112,7 @@ def test_dead_agents_and_unavailable_actions(rollouts, env3m):
     attack_range = float(env3m.env.unit_type_attack_ranges[0])  # 3m: marines only
     expected = (dist < attack_range) & alive[..., None, n:] & alive[..., :n, None]
     clear = np.abs(dist - attack_range) > 1e-3  # leave out pairs on the boundary (rounding)
-    np.testing.assert_array_equal(obs.avail[..., 5:][clear], expected[clear])
+    np.testing.assert_array_equal(obs.action_mask[..., 5:][clear], expected[clear])
     assert expected[clear].any() and not expected[clear].all()  # both cases occur
 
 
@@ -506,25 +523,25 @@ def _policy_rollout(env: SmaxEnv, key, scripted, n_steps: int):
     """One episode's observations (and SMAX's raw world state) under random play or, where
     ``scripted``, "attack the first available enemy, else move toward the enemies"."""
     k_reset, k_steps = jax.random.split(key)
-    state, ob0 = env.reset(k_reset)
+    ob0, state = env.reset(k_reset)
     moves = jnp.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])  # N, E, S, W
 
     def act(k, st, ob):
-        random = jax.random.categorical(k, jnp.where(ob.avail, 0.0, -jnp.inf))
+        random = jax.random.categorical(k, jnp.where(ob.action_mask, 0.0, -jnp.inf))
         inner = st.state
         enemy = jnp.arange(inner.unit_alive.shape[0]) >= env.n_agents
         w = (enemy & inner.unit_alive).astype(jnp.float32)
         target = (inner.unit_positions * w[:, None]).sum(0) / jnp.maximum(w.sum(), 1.0)
         toward = jnp.argmax((target - inner.unit_positions[: env.n_agents]) @ moves.T, axis=1)
-        can_attack = ob.avail[:, 5:].any(axis=1)
-        attack = 5 + jnp.argmax(ob.avail[:, 5:], axis=1)
-        aimed = jnp.where(can_attack, attack, jnp.where(ob.avail[:, :4].any(1), toward, 4))
+        can_attack = ob.action_mask[:, 5:].any(axis=1)
+        attack = 5 + jnp.argmax(ob.action_mask[:, 5:], axis=1)
+        aimed = jnp.where(can_attack, attack, jnp.where(ob.action_mask[:, :4].any(1), toward, 4))
         return jnp.where(scripted, aimed, random).astype(jnp.int32)
 
     def step(carry, k):
         st, ob = carry
         k_a, k_e = jax.random.split(k)
-        st, ob2, out = env.step(k_e, st, act(k_a, st, ob))
+        ob2, st, out = _step(env, k_e, st, act(k_a, st, ob))
         return (st, ob2), (ob2, out, env.env.get_world_state(st))
 
     _, (obs, outs, raw) = jax.lax.scan(step, (state, ob0), jax.random.split(k_steps, n_steps))

@@ -81,8 +81,7 @@ def main(argv=None) -> None:
         for b in rec["bins"]:
             td = "–" if b["mean_abs_td"] is None else f"{b['mean_abs_td']:.3f}"
             print(
-                f"| {s} | {b['bin']} | {b['buffer_share']:.3f} | {b['sampling_share']:.3f} "
-                f"| {td} |"
+                f"| {s} | {b['bin']} | {b['buffer_share']:.3f} | {b['sampling_share']:.3f} | {td} |"
             )
 
 

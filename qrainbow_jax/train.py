@@ -1,64 +1,18 @@
-"""The compiled training loop: acting in vmapped environments, replay, updates (issue 4).
+"""The compiled training loop of the robot task: acting in vmapped environments, replay, updates.
 
-PureJaxRL's ``make_train`` shape (one ``jax.jit`` over a ``lax.scan`` of iterations, seeds and
-settings as ``jax.vmap`` axes), with module-level pure functions and a named ``RunnerState``.
-The trainer never imports an environment package: it talks to any environment that meets the
-contract of docs/architecture.md §1 (see :mod:`qrainbow_jax.rollout`).
+PureJaxRL's ``make_train`` shape: one ``jax.jit`` over a ``lax.scan`` of iterations, runs
+(seeds × settings) on a ``jax.vmap`` axis, module-level pure functions and a named
+``RunnerState``. The trainer never imports an environment package; it talks to any
+environment that meets the contract of docs/architecture.md (see :mod:`qrainbow_jax.rollout`).
 
-Public API (R = runs = seeds × settings, T = iterations of a chunk, E = n_envs, N agents)
----------------------------------------------------------------------------------------
-``TrainConfig`` frozen, validated dataclass (fields below) with the ``LearnerConfig`` nested as
-    ``learner`` (which owns the replay: ``learner.replay.capacity``, ``batch_size``, ``per``,
-    ``alpha``, ``beta0``, ``beta_final``, ``eps``, ``is_norm``).
-``TrainHyperParams`` (flax.struct, traced scalars, vmappable): ``learner`` (learner.HyperParams:
-    lr, gamma, attend_reg_coef, target_period [updates], tau, grad_clip), ``per_alpha``,
-    ``beta0``, ``eps_decay`` (robot decisions). ``TrainHyperParams.from_config(cfg, **overrides)``
-    with override names ``lr gamma attend_reg_coef target_period tau grad_clip per_alpha beta0
-    eps_decay``; ``stack_hparams(*hps)`` stacks settings on a leading axis.
-``build_networks(learner_cfg, robot_types, n_action_channels, state_kind="map")
-    -> (TeamNetworks, mixer | None)``: one QMapNet per distinct robot type (width =
-    ``network.trunk_channels[0]``) and the configured mixer (map-state encoder).
-``make_trainer(train_cfg, env, env_params, team_networks, mixer) -> Trainer``
-``make_runs(key, settings: Sequence[TrainHyperParams], n_seeds) -> (keys [R], hparams [R])``
-    run r = setting r // n_seeds, seed r % n_seeds; seed s uses the same key under every
-    setting (common random numbers).
-``Trainer`` (frozen dataclass). Single-run pure functions (vmap/jit them yourself, e.g.
-    ``jax.jit(jax.vmap(jax.vmap(trainer.run_chunk ...)))`` over [K settings, S seeds]):
-    ``init(key, hparams: TrainHyperParams) -> RunnerState``
-    ``run_chunk(runner, n_iterations: int [static]) -> (runner, ChunkMetrics [T])``: one
-        ``lax.scan`` of T iterations; 2 chunks of n give exactly 1 chunk of 2n (while
-        the run has budget left: a chunk started with none leaves the runner unchanged).
-    ``evaluate(runner_or_agent_params, key, n_episodes: int [static]) -> EvalMetrics
-        [n_episodes]`` (:mod:`qrainbow_jax.evaluation`; ε = ``cfg.eval_eps``; a RunnerState
-        also sets the env's γ from its hparams).
-    Jitted versions over a leading run axis R (jit boundaries drawn once here):
-    ``jit_init(keys [R], hparams [R]) -> RunnerState [R]``;
-    ``jit_run_chunk(runner [R], n_iterations=cfg.chunk_iterations) -> (runner [R],
-        ChunkMetrics [R, T])``: the input runner is DONATED (do not read it afterwards;
-        checkpoint before the call);
-    ``jit_evaluate(runner [R], keys [R], n_episodes=cfg.eval_episodes) -> EvalMetrics [R, E']``.
-    ``default_hparams(**overrides)``; ``done(runner) -> bool``: decisions >= total_decisions
-    or halted (the host loops chunks until every run is done; a done run's chunks leave it
-    unchanged); ``halt(runner, stop: bool[]) -> runner`` ends a run early where ``stop`` (a
-    pruned trial of a sweep, a diverged member).
-``RunnerState`` (flax.struct): ``env_state`` [E], ``obs`` [E] (latest observation), ``held``
-    f32[E, N, ...] (each agent's macro-observation at its last decision), ``actions`` i32[E, N],
-    ``ep_return`` f32[E], ``learner`` (LearnerState), ``buffer`` (replay state), ``key``,
-    ``hparams`` (TrainHyperParams), ``iteration`` i32[], ``decisions`` i32[] (robot
-    decisions), ``update_credit`` f32[], ``episodes`` i32[], ``nonfinite`` bool[] (sticky),
-    ``halted`` bool[] (set by ``Trainer.halt``).
-``ChunkMetrics`` (flax.struct, every field [T]; ``as_dict()`` names ``ret`` "return"):
-    ``decisions``, ``updates`` (cumulative), ``n_updates`` (this iteration), ``epsilon``,
-    ``beta``, ``loss``, ``td_abs``, ``q_taken``, ``grad_norm`` (means over this iteration's
-    updates, 0 if none), ``nonfinite`` (a non-finite loss in this iteration), ``episodes``
-    (episodes that ended in this iteration) and SUMS over those episodes of ``time_cost`` (s),
-    ``cubes``, ``collisions``, ``ret`` (undiscounted team return), ``won``.
-``EvalMetrics`` (:mod:`qrainbow_jax.evaluation`, every field [n_episodes]): ``time_cost``,
-    ``robot_collisions``, ``cubes_delivered``, ``ret``, ``decisions``, ``won``, ``terminated``,
-    ``capped``; ``as_dict()``; ``evaluation.summarise(m)`` -> mean/std per field.
+Entry points: ``TrainConfig`` (validated; the learner's config nested as ``learner``),
+``TrainHyperParams`` (the traced, vmappable settings), ``build_networks``, ``make_trainer`` ->
+``Trainer`` (single-run ``init`` / ``run_chunk`` / ``evaluate`` / ``halt`` and their jitted
+versions over a leading run axis), ``make_runs`` (keys and settings of K settings × S seeds,
+the same key per seed under every setting). Each class and function states its shapes.
 
-One iteration (all inside the compiled program)
------------------------------------------------
+One iteration (all inside the compiled program):
+
 1. ε = linear(decisions; eps_start → eps_end over ``hparams.eps_decay`` decisions);
    β = beta0 → beta_final linearly over ``total_decisions``.
 2. Decentralised ε-greedy (or noisy-greedy) selection for the deciding agents from their local
@@ -66,22 +20,16 @@ One iteration (all inside the compiled program)
 3. One vmapped ``env.step`` (a macro-step: it runs until some agent's macro-action ends).
 4. Mac-JERT records (:func:`rollout.make_records`): terminal = terminated or (truncated and
    not bootstrap_on_truncation), done_next = next decide (all True at an episode end),
-   rc = ``team_reward_discounted`` ("duration" mode; the env's ``gamma_primitive`` is set to
-   the run's γ so rc and the γ^dur bootstrap agree) or ``team_reward`` ("per_decision");
-   busy agents appear with their held observation and action (``learner.busy_obs="held"``)
-   or with their maps now and the env's ``kept_action`` ("current"). Maps are quantised
-   (``storage_dtype``) and added to replay.
-5. Once ``decisions >= learning_starts`` and the buffer can sample, the update credit grows by
-   (decisions this iteration) / ``train_freq`` (or, with ``updates_per_iteration`` = u set,
-   floor((t+1)·u) − floor(t·u) updates run at iteration t: the same count in every run of a
-   vmap); floor(credit) updates run (at most ``max_updates_per_iteration``) in a
-   ``lax.while_loop``: sample with β, decode, learner
-   ``update`` (which also does the target update every ``target_period`` updates; with
-   ``multistep="nstep"`` or ``"macro"`` each sampled record comes with the same env's next n−1
-   records,
-   :func:`replay_windows`), then PER
-   priorities ``(|δ| + eps)^per_alpha`` (alpha applied here so it can be traced; the buffer
-   itself is built with alpha = 1, eps = 0).
+   rc = ``team_reward_discounted`` ("duration" mode; the env's ``gamma_primitive`` is the
+   run's γ so rc and the γ^dur bootstrap agree) or ``team_reward`` ("per_decision"); busy
+   agents appear with their held observation and action (``busy_obs="held"``) or with their
+   maps now and the env's ``kept_action`` ("current"). Maps are quantised and added to replay.
+5. Once ``decisions >= learning_starts`` the update credit grows by (decisions this
+   iteration) / ``train_freq`` (or ``updates_per_iteration`` per iteration, the same count in
+   every run of a vmap); floor(credit) updates run (at most ``max_updates_per_iteration``) in a
+   ``lax.while_loop``: sample with β, decode, learner ``update`` (the target update every
+   ``target_period`` updates; n-step and macro windows read each env's next records), then
+   PER priorities ``(|δ| + eps)^per_alpha`` (α applied here so that it can be traced).
 """
 
 from __future__ import annotations
@@ -330,7 +278,15 @@ def build_networks(
 
 @struct.dataclass
 class RunnerState:
-    """Everything one run carries between iterations (see module docstring)."""
+    """Everything one run carries between iterations (E = n_envs, N agents).
+
+    ``env_state`` [E], ``obs`` [E] (latest observation), ``held`` f32[E, N, ...] (each agent's
+    macro-observation at its last decision), ``actions`` i32[E, N], ``ep_return`` f32[E],
+    ``learner`` (LearnerState), ``buffer`` (replay state), ``key``, ``hparams``
+    (TrainHyperParams), ``iteration`` i32[], ``decisions`` i32[] (robot decisions),
+    ``update_credit`` f32[], ``episodes`` i32[], ``nonfinite`` bool[] (sticky), ``halted``
+    bool[] (set by ``Trainer.halt``: the run neither acts nor learns again).
+    """
 
     env_state: Any
     obs: Any
@@ -351,10 +307,14 @@ class RunnerState:
 
 @struct.dataclass
 class ChunkMetrics:
-    """Per-iteration metrics (see module docstring); every field [T].
+    """Per-iteration metrics; every field [T] (``as_dict()`` names ``ret`` "return").
 
-    Episode fields are SUMS over the episodes that ended in the iteration (``episodes`` of
-    them): divide by ``episodes`` for means.
+    ``decisions``, ``updates`` (cumulative), ``n_updates`` (this iteration), ``epsilon``,
+    ``beta``, ``loss``, ``td_abs``, ``q_taken``, ``grad_norm`` (means over the iteration's
+    updates, 0 if none), ``nonfinite`` (a non-finite loss in this iteration), ``episodes``
+    (episodes that ended in the iteration) and SUMS over those episodes of ``time_cost`` (s),
+    ``cubes``, ``collisions``, ``ret`` (undiscounted team return) and ``won``: divide by
+    ``episodes`` for means.
     """
 
     decisions: jax.Array  # i32 cumulative robot decisions
@@ -737,7 +697,16 @@ def evaluate(
 
 @dataclasses.dataclass(frozen=True)
 class Trainer:
-    """Single-run pure functions and their jitted run-batched versions (module docstring)."""
+    """Single-run pure functions and their jitted versions over a leading run axis R.
+
+    ``init(key, hparams) -> RunnerState``; ``run_chunk(runner, n [static]) -> (runner,
+    ChunkMetrics [n])``: one ``lax.scan`` of n iterations (2 chunks of n equal 1 of 2n while
+    the run has budget; a run without budget or halted stands still); ``evaluate(runner or
+    agent params, key, n_episodes [static]) -> EvalMetrics [n_episodes]`` (ε = ``eval_eps``);
+    ``halt(runner, stop bool[])``; ``done(runner)``; ``default_hparams(**overrides)``.
+    ``jit_init(keys [R], hparams [R])``, ``jit_run_chunk(runner [R], n)`` (the input runner
+    is DONATED: checkpoint before the call) and ``jit_evaluate(runner [R], keys [R], n)``.
+    """
 
     cfg: TrainConfig
     init: Callable[[jax.Array, TrainHyperParams], RunnerState]

@@ -131,9 +131,9 @@ def bench_breakdown(args, trainer) -> dict:
 
 def main(argv=None) -> dict:
     args = _args(argv)
-    from experiments.train import enable_compilation_cache
+    from experiments.train import load_backend
 
-    enable_compilation_cache()
+    load_backend("smax:3m")  # and jax's persistent compilation cache
     results = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
     results.update(
         reference={"jaxmarl_qmix_3s5z_hidden64_per_seed": JAXMARL_QMIX_3S5Z},

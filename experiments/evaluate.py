@@ -111,14 +111,13 @@ def main(argv: Sequence[str] | None = None, backend: Any = None) -> int:
     args = st.parse_cli(build_parser(), argv)
     if isinstance(args, int):  # --help (0) or a bad option (2)
         return args
-    from experiments.train import enable_compilation_cache, load_backend
+    from experiments.train import load_backend
 
-    enable_compilation_cache()
     try:
         opts = _check(args)
-        backend = backend or load_backend()
         rd = rdir.RunDir(args.run_dir)
         resolved = rd.read_config()
+        backend = backend or load_backend(resolved["scenario"])
         from experiments.program import Program
 
         program = Program(resolved, backend)

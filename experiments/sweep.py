@@ -42,6 +42,7 @@ import socket
 import sys
 import threading
 import time
+import tomllib
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -79,6 +80,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------ options
+
+
+def _scenario_of(path: Path) -> str | None:
+    """The space file's scenario (None when unreadable: ``search_space.load`` says why)."""
+    try:
+        return tomllib.loads(path.read_text()).get("scenario")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -419,12 +428,11 @@ def main(argv: Sequence[str] | None = None, backend: Any = None) -> int:
     args = st.parse_cli(build_parser(), argv)
     if isinstance(args, int):  # --help (0) or a bad option (2)
         return args
-    from experiments.train import enable_compilation_cache, load_backend
+    from experiments.train import load_backend
 
-    enable_compilation_cache()
     try:
         _check(args)
-        backend = backend or load_backend()
+        backend = backend or load_backend(_scenario_of(args.space))
         search = ss.load(args.space, dict(backend.SWEEPABLE))
         resolved = resolve_run(args, search, backend)
         if args.sampler == "grid":

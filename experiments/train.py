@@ -150,11 +150,13 @@ SMAX_PREFIX = "smax:"
 
 def load_backend(scenario: str | None = None) -> Any:
     """The trainer backend of ``scenario`` (imported on first use): :mod:`experiments.smax_backend`
-    for ``smax:<map>``, else :mod:`experiments.backend` (the grid world).
+    for ``smax:<map>``, else :mod:`experiments.backend` (the grid world). Turns on jax's
+    persistent compilation cache first (:func:`enable_compilation_cache`).
 
     Raises:
         settings.ConfigError: the backend cannot be imported (for example jax is missing).
     """
+    enable_compilation_cache()
     try:
         if scenario is not None and str(scenario).startswith(SMAX_PREFIX):
             from experiments import smax_backend as backend
@@ -279,7 +281,6 @@ def main(
     args = st.parse_cli(build_parser(sweepable), argv)
     if isinstance(args, int):  # --help (0) or a bad option (2)
         return args
-    enable_compilation_cache()
     try:
         backend = backend or load_backend(scenario_of(args))
         if args.print_config:

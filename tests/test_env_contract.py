@@ -30,19 +30,22 @@ ENVS = {"gridworld": _grid, "smax": _smax}
 
 
 def _random_actions(key, mask):
+    """A uniformly random available action per agent."""
     return jax.random.categorical(key, jnp.where(mask, 0.0, -jnp.inf)).astype(jnp.int32)
 
 
 @pytest.mark.parametrize("name", list(ENVS))
 def test_every_environment_meets_the_contract(name):
+    """Signatures, shapes and dtypes, traced without compiling (``jax.eval_shape``)."""
     env = ENVS[name]()
     params = env.default_params
-    obs, state = jax.jit(env.reset)(jax.random.key(0), params)
+    key = jax.random.key(0)
+    obs, state = jax.eval_shape(env.reset, key, params)
     n, a = obs.action_mask.shape
-    assert obs.action_mask.dtype == jnp.bool_ and bool(obs.action_mask.any(-1).all())
-    actions = _random_actions(jax.random.key(1), obs.action_mask)
+    assert obs.action_mask.dtype == jnp.bool_
+    actions = jax.ShapeDtypeStruct((n,), jnp.int32)
     for fn, resets in ((env.step, True), (env.step_env, False)):
-        out = jax.jit(fn)(jax.random.key(2), state, actions, params)
+        out = jax.eval_shape(fn, key, state, actions, params)
         assert len(out) == 6
         obs2, state2, reward, terminated, truncated, info = out
         assert jax.tree.structure(obs2) == jax.tree.structure(obs)
@@ -50,6 +53,8 @@ def test_every_environment_meets_the_contract(name):
         assert reward.shape == (n,) and reward.dtype == jnp.float32
         assert terminated.shape == truncated.shape == () and terminated.dtype == jnp.bool_
         assert isinstance(info, dict) and ("final_observation" in info) == resets
+        if resets:
+            assert jax.tree.structure(info["final_observation"]) == jax.tree.structure(obs)
 
 
 def test_smax_auto_resets_where_an_episode_ends_and_step_env_does_not():

@@ -87,6 +87,12 @@ def test_bad_options_exit_2_and_write_nothing(tmp_path: Path, capsys, args, name
     assert not any(tmp_path.iterdir())
 
 
+GRID_BEFORE = {
+    0: [(59, 0.45326828956604004), (129, 0.46610501408576965)],
+    1: [(64, 0.3331756293773651)],
+}
+
+
 def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_path: Path, capsys):
     """Two presets × two seeds for 60 decisions, built one algorithm per command (as across
     sessions), then both at once: the second reads the finished run directories instead of
@@ -95,6 +101,16 @@ def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_p
     argv = ["--algos", "qrainbow,iql_sim", "--seeds", "2", "--steps", "60", "--chunk", "4"]
     argv += ["--eval-episodes", "2", "--runs", str(runs), "--out", str(out)]
     assert compare.main(["--algos", "qrainbow", *argv[2:]]) == 0
+    # the qrainbow run is the one the code gave before its presets held their whole
+    # configuration and SMAX joined the CLI (the same command at 773bf4c): rows and final means
+    for seed, pinned in GRID_BEFORE.items():
+        log = runs / "qrainbow" / "metrics" / f"seed{seed}.jsonl"
+        rows = [json.loads(x) for x in log.read_text().splitlines()]
+        assert [r["decisions"] for r in rows] == [d for d, _ in pinned]
+        assert [r["loss"] for r in rows] == pytest.approx([x for _, x in pinned], rel=1e-5)
+    final = json.loads((runs / "qrainbow" / "final_eval.json").read_text())["members"]
+    assert [m["cubes_delivered_mean"] for m in final] == [0.5, 1.5]
+    assert [m["return_mean"] for m in final] == pytest.approx([-348.1119, -332.0893], rel=1e-5)
     alone = json.loads(out.with_suffix(".json").read_text())
     assert list(alone["algos"]) == ["qrainbow"]
     capsys.readouterr()

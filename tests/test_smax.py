@@ -13,6 +13,7 @@ import pytest
 
 from qrainbow_jax import sequence
 from qrainbow_jax.config import preset
+from qrainbow_jax.gru import gru_recurrence
 from qrainbow_jax.smax import SmaxEnv, make_env
 
 pytestmark = pytest.mark.compile_heavy
@@ -375,7 +376,7 @@ def test_gru_recurrence_vjp_matches_autodiff():
     def loss(f, *args):
         return jnp.sum((f(*args) - target) ** 2)
 
-    fast = partial(sequence.gru_recurrence, resets=resets)
+    fast = partial(gru_recurrence, resets=resets)
     args = (w_h, b_i, b_hn, xi)
     np.testing.assert_allclose(fast(*args), plain(*args), rtol=1e-6, atol=1e-6)
     g_fast = jax.grad(partial(loss, fast), argnums=(0, 1, 2, 3))(*args)

@@ -56,6 +56,7 @@ from qrainbow_jax.gru import gru_recurrence
 from qrainbow_jax.heads import VectorQHead
 from qrainbow_jax.learner import HyperParams, build_mixer, make_optimiser
 from qrainbow_jax.networks import GRUAgent, MLPAgent, agent_inputs
+from qrainbow_jax.pytree import tree_where
 from qrainbow_jax.smax import SmaxEnv
 
 
@@ -354,15 +355,6 @@ def _mix(trainer: Trainer, mixer_params, qs, state, feats):
     return q_tot.reshape(t, b), aux["attend_reg"].reshape(t, b)
 
 
-def _masked_argmax(q: jax.Array, avail: jax.Array) -> jax.Array:
-    """q f32[..., N, A], avail bool[..., N, A] -> i32[..., N] (targets.masked_argmax)."""
-    lead = q.shape[:-2]
-    flat = jax.vmap(targets.masked_argmax)(
-        q.reshape(-1, *q.shape[-2:]), avail.reshape(-1, *avail.shape[-2:])
-    )
-    return flat.reshape(*lead, q.shape[-2])
-
-
 def _take(q: jax.Array, a: jax.Array) -> jax.Array:
     return jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]
 
@@ -377,7 +369,7 @@ def sequence_td(trainer: Trainer, params, target_params, batch: Episode, gamma):
     state, feats = sw(batch.state), sw(batch.features)
     chosen = _take(q[:-1], acts)  # [T, B, N]
     selector = jax.lax.stop_gradient(q[1:]) if cfg.double_q else q_tgt[1:]
-    a_next = _masked_argmax(selector, avail[1:])
+    a_next = targets.masked_argmax(selector, avail[1:])
     q_tot, reg = _mix(trainer, params["mixer"], chosen, state[:-1], feats[:-1])
     q_next, _ = _mix(
         trainer, target_params["mixer"], _take(q_tgt[1:], a_next), state[1:], feats[1:]
@@ -596,10 +588,6 @@ def learn_step(
     return params, opt_state, buf, dict(aux, loss=loss, grad_norm=gnorm)
 
 
-def _select(pred: jax.Array, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)
-
-
 def train_iteration(
     trainer: Trainer,
     runner: RunnerState,
@@ -633,12 +621,12 @@ def train_iteration(
     # learn_step changes only the priorities: select those, never the stored episodes
     new = (params, opt_state, buf2.replace(items=None))
     old = (runner.params, runner.opt_state, buf.replace(items=None))
-    params, opt_state, buf2 = _select(ready, new, old)
+    params, opt_state, buf2 = tree_where(ready, new, old)
     buf2 = buf2.replace(items=buf.items)
     ep_before = runner.episodes
     ep_after = ep_before + jnp.where(active, s.n_envs, 0)
     due = ready & (ep_after // hp.target_period > ep_before // hp.target_period)
-    target = _select(due, params, runner.target_params)
+    target = tree_where(due, params, runner.target_params)
     runner = runner.replace(
         params=params,
         opt_state=opt_state,

@@ -14,12 +14,12 @@ NEG_INF = -1e10  # value given to unavailable actions before every argmax (docs/
 
 
 def masked_argmax(q: jax.Array, avail: jax.Array) -> jax.Array:
-    """Per-agent argmax over available actions. q: f32[N, A], avail: bool[N, A] -> i32[N].
+    """Per-agent argmax over available actions. q f32[..., N, A], avail bool[..., N, A] ->
+    i32[..., N] (any leading axes: time, batch).
 
     An agent with no available action falls back to the plain argmax (never happens in a valid
     record; keeps the result in range).
     """
-    chex.assert_rank([q, avail], 2)
     chex.assert_equal_shape([q, avail])
     any_avail = jnp.any(avail, axis=-1, keepdims=True)
     use = jnp.logical_or(avail, jnp.logical_not(any_avail))

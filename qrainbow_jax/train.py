@@ -46,6 +46,7 @@ from flax import struct
 from qrainbow_jax import acting, evaluation, replay, rollout
 from qrainbow_jax.config import LearnerConfig
 from qrainbow_jax.learner import HyperParams, LearnerState, build_mixer, init_learner, update
+from qrainbow_jax.pytree import tree_where
 from qrainbow_jax.types import MacTransition
 
 # ------------------------------------------------------------------------------------ config
@@ -579,10 +580,6 @@ def _n_updates(st: _Static, r: RunnerState, new_decisions: jax.Array):
     return n, jnp.minimum(credit - n, cap)
 
 
-def _where(keep: jax.Array, new: Any, old: Any) -> Any:
-    return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, old)
-
-
 def iteration(st: _Static, env_params: Any, r: RunnerState, _=None, active=True):
     """One training iteration (module docstring steps 1-5). Returns (runner, ChunkMetrics).
 
@@ -623,7 +620,7 @@ def iteration(st: _Static, env_params: Any, r: RunnerState, _=None, active=True)
         key=key,
     )
     bare = lambda x: x.replace(buffer=None, learner=None)  # noqa: E731
-    r = _where(active, bare(moved), bare(r)).replace(buffer=buf, learner=r.learner)
+    r = tree_where(active, bare(moved), bare(r)).replace(buffer=buf, learner=r.learner)
     n, credit = _n_updates(st, r, new_dec)
     n, credit = jnp.where(active, n, 0), jnp.where(active, credit, r.update_credit)
     r, sums, bad = run_updates(st, r, n, beta, k_update)

@@ -42,12 +42,12 @@ OPTIONS: dict[str, tuple[Any, str]] = {
     "scenario": (
         "4L-SmallEmpty",
         "grid-world scenario: one of the paper's 16, or any team composed the same way "
-        "(e.g. 1L-SmallEmpty, 3L1P-LargeEmpty)",
+        "(e.g. 1L-SmallEmpty, 3L1P-LargeEmpty); or smax:<map>",
     ),
     "algo": ("qrainbow", "algorithm preset"),
     "seeds": (1, "number of seeds S (seed values seed, seed+1, ...)"),
     "seed": (0, "first seed value"),
-    "steps": (200_000, "robot decisions to train per seed (per setting)"),
+    "steps": (200_000, "robot decisions (SMAX: env steps) to train per seed (per setting)"),
     "chunk": (200, "training iterations per compiled chunk (log/checkpoint granularity)"),
     "eval_every": (10, "evaluate every N chunks (0: only the final evaluation)"),
     "eval_episodes": (20, "episodes per evaluation (per seed and setting)"),

@@ -83,11 +83,9 @@ class TrainConfig:
     time_buckets: int = 4
 
     def __post_init__(self) -> None:
-        for f in ("total_decisions", "chunk_iterations", "eval_episodes", "n_envs", "capacity"):
+        counts = ("total_decisions", "chunk_iterations", "eval_episodes", "n_envs", "capacity")
+        for f in (*counts, "collect_chunk", "time_buckets", "epsilon_anneal_steps"):
             _at_least(f, getattr(self, f), 1)
-        for f in ("collect_chunk", "time_buckets"):
-            _at_least(f, getattr(self, f), 1)
-        _at_least("epsilon_anneal_steps", self.epsilon_anneal_steps, 1)
         for f in ("epsilon_start", "epsilon_end"):
             v = getattr(self, f)
             if not isinstance(v, int | float) or not 0.0 <= v <= 1.0:

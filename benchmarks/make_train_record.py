@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from experiments import run_dir as rdir
-from experiments.compare import METRICS
+from experiments.tasks import GRID
 
 
 def _policy(row: dict[str, Any]) -> dict[str, dict[str, float]]:
-    return {m: {"mean": row[f"{k}_mean"], "std": row[f"{k}_std"]} for m, k in METRICS.items()}
+    metrics = GRID.metrics.items()
+    return {m: {"mean": row[f"{k}_mean"], "std": row[f"{k}_std"]} for m, k in metrics}
 
 
 def record(run: Path, started: float) -> dict[str, Any]:

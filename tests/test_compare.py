@@ -93,6 +93,7 @@ GRID_BEFORE = {
 }
 
 
+@pytest.mark.slow  # 261 s of a cold default run (two real programs and the baselines')
 def test_tiny_comparison_writes_the_results_and_resumes_without_retraining(tmp_path: Path, capsys):
     """Two presets × two seeds for 60 decisions, built one algorithm per command (as across
     sessions), then both at once: the second reads the finished run directories instead of

@@ -29,6 +29,7 @@ from typing import Any
 from qrainbow_jax.config import parse_value
 
 FORMAT = 1
+SMAX_PREFIX = "smax:"  # scenario names of SMAX maps: smax:<map>
 ENV_KEYS = (
     "cells_per_metre",
     "gamma_primitive",

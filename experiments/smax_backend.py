@@ -28,10 +28,11 @@ import jax.numpy as jnp
 from flax import struct
 
 from experiments.program import MEMBER_AXIS
+from experiments.settings import SMAX_PREFIX
 from qrainbow_jax import config as qc
+from qrainbow_jax import sequence
 from qrainbow_jax.learner import HyperParams
 
-PREFIX = "smax:"
 # iql_sim is the robot task's baseline (per-robot macro-action transitions)
 ALGOS = tuple(a for a in qc.PRESETS if a != "iql_sim")
 SWEEPABLE = {
@@ -99,8 +100,6 @@ class TrainConfig:
 
     def loop_settings(self, episode_limit: int) -> Any:
         """The :class:`qrainbow_jax.sequence.LoopSettings` of this run (β over its updates)."""
-        from qrainbow_jax import sequence
-
         per_iteration = self.n_envs * max(1, episode_limit // 2)  # env steps, about
         return sequence.LoopSettings(
             n_envs=self.n_envs,
@@ -126,9 +125,9 @@ def map_name(scenario: str) -> str:
     """``"smax:3m"`` -> ``"3m"``; a clear error for anything else."""
     from qrainbow_jax.smax import MAPS
 
-    name = scenario.removeprefix(PREFIX)
-    if not scenario.startswith(PREFIX) or name not in MAPS:
-        allowed = ", ".join(PREFIX + m for m in MAPS)
+    name = scenario.removeprefix(SMAX_PREFIX)
+    if not scenario.startswith(SMAX_PREFIX) or name not in MAPS:
+        allowed = ", ".join(SMAX_PREFIX + m for m in MAPS)
         raise ValueError(f"scenario {scenario!r} is not a SMAX map; allowed: {allowed}")
     return name
 
@@ -174,8 +173,6 @@ def validate(learner: qc.LearnerConfig, train: TrainConfig, options: dict[str, A
         )
     if learner.tau != 1.0:
         raise ValueError(f"learner.tau={learner.tau!r}: the episode loop copies the target (1.0)")
-    from qrainbow_jax import sequence
-
     sequence.check_config(learner)
 
 
@@ -196,15 +193,11 @@ class SmaxTrainer:
     total_steps: int
 
     def init(self, key: jax.Array, hparams: HyperParams) -> Runner:
-        from qrainbow_jax import sequence
-
         inner = sequence.init_runner(self.seq, key)
         return Runner(inner, hparams, jnp.zeros((), jnp.bool_))
 
     def run_chunk(self, runner: Runner, n: int) -> tuple[Runner, dict[str, jax.Array]]:
         """``n`` iterations; metrics [n] in the logs' vocabulary (``logging_utils``)."""
-        from qrainbow_jax import sequence
-
         active = (runner.inner.env_steps < self.total_steps) & ~runner.halted
         n_envs = self.seq.settings.n_envs
 
@@ -231,8 +224,6 @@ class SmaxTrainer:
 
     def evaluate(self, runner: Runner, key: jax.Array, n_episodes: int) -> dict[str, jax.Array]:
         """Greedy test episodes: per episode ``won``, ``return``, ``length`` f32[n_episodes]."""
-        from qrainbow_jax import sequence
-
         eps = sequence.collect(self.seq, runner.inner.params, key, 0.0, n_episodes, MEMBER_AXIS)
         return {
             "won": eps.won.astype(jnp.float32),
@@ -246,7 +237,5 @@ class SmaxTrainer:
 
 def build_trainer(env: Any, env_params: Any, learner: qc.LearnerConfig, train: TrainConfig):
     """The trainer of one member run (the program vmaps it over settings × seeds)."""
-    from qrainbow_jax import sequence
-
     settings = train.loop_settings(env.episode_limit)
     return SmaxTrainer(sequence.build_trainer(learner, env, settings), train.total_decisions)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 from experiments import paper
+from experiments.settings import SMAX_PREFIX
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,8 +79,6 @@ SMAX = TaskReport(
 
 def report_for(scenario: str) -> TaskReport:
     """SMAX for ``smax:<map>``, else the grid world (the scenario is checked elsewhere)."""
-    from experiments.train import SMAX_PREFIX
-
     return SMAX if scenario.startswith(SMAX_PREFIX) else GRID
 
 
@@ -101,7 +100,7 @@ def paper_record(scenario: str) -> dict[str, dict[str, object]]:
     if report_for(scenario) is SMAX:
         return {
             name: {"win_rate": rate / 100, "smac_map": smac}
-            for name, smac, rate in paper.smac_win_rates(scenario.split(":", 1)[1])
+            for name, smac, rate in paper.smac_win_rates(scenario.removeprefix(SMAX_PREFIX))
         }
     if scenario not in paper.TIME_COST_S:
         return {}

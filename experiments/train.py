@@ -104,7 +104,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     from qrainbow_jax.config import PRESETS
     from qrainbow_jax.smax import MAPS
 
-    smax = ", ".join(SMAX_PREFIX + m for m in MAPS)
+    smax = ", ".join(st.SMAX_PREFIX + m for m in MAPS)
     choices = {"scenario": (*SCENARIOS, f"or a SMAX map: {smax}"), "algo": PRESETS}
     for name, (default, help_) in st.OPTIONS.items():
         flag = "--" + name.replace("_", "-")
@@ -145,9 +145,6 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-SMAX_PREFIX = "smax:"
-
-
 def load_backend(scenario: str | None = None) -> Any:
     """The trainer backend of ``scenario`` (imported on first use): :mod:`experiments.smax_backend`
     for ``smax:<map>``, else :mod:`experiments.backend` (the grid world). Turns on jax's
@@ -158,7 +155,7 @@ def load_backend(scenario: str | None = None) -> Any:
     """
     enable_compilation_cache()
     try:
-        if scenario is not None and str(scenario).startswith(SMAX_PREFIX):
+        if scenario is not None and str(scenario).startswith(st.SMAX_PREFIX):
             from experiments import smax_backend as backend
         else:
             from experiments import backend

@@ -38,7 +38,7 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=3000, help="timed env steps per seed")
     p.add_argument("--envs", type=int, default=8)
     p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--time-buckets", type=int, default=4, help="as train.time_buckets")
+    p.add_argument("--row-buckets", type=int, default=4, help="as train.row_buckets")
     p.add_argument("--breakdown", action="store_true")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/smax_bench.json"))
     return p.parse_args(argv)
@@ -51,7 +51,7 @@ def _trainer(args, map_name: str, algo: str):
 
     learner = with_values(sb.base_learner(algo), {"replay.batch_size": args.batch})
     fields = {"total_decisions": 10 * args.steps, "n_envs": args.envs}
-    train = sb.make_train(learner, {**fields, "time_buckets": args.time_buckets})
+    train = sb.make_train(learner, {**fields, "row_buckets": args.row_buckets})
     env, _ = sb.make_env(f"smax:{map_name}", {})
     return sb.build_trainer(env, None, learner, train).seq
 
@@ -141,7 +141,7 @@ def main(argv=None) -> dict:
             "envs": args.envs,
             "batch": args.batch,
             "timed_steps": args.steps,
-            "time_buckets": args.time_buckets,
+            "row_buckets": args.row_buckets,
         },
         machine=f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start",
     )

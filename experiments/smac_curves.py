@@ -61,7 +61,7 @@ QUICK = {
         "train.n_envs=2",
         "learner.replay.batch_size=2",
         "train.capacity=16",
-        "train.time_buckets=1",
+        "train.row_buckets=1",
     ],
 }
 

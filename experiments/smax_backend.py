@@ -67,8 +67,8 @@ class TrainConfig:
     ``total_decisions // 20 + n_envs``. epsilon_anneal_steps: ε falls linearly from
     epsilon_start to epsilon_end over these env steps (PyMARL2: 100k; :func:`make_train`
     gives min(100k, half the budget) unless a run sets it).
-    collect_chunk: collection steps per scan chunk. time_buckets: unroll lengths the learner
-    picks from (T/k .. T).
+    collect_chunk: collection steps per scan chunk. row_buckets: the row counts (B/k .. B)
+    the learner packs each sampled batch of B episodes into (:mod:`qrainbow_jax.packing`).
     """
 
     learner: qc.LearnerConfig
@@ -81,11 +81,11 @@ class TrainConfig:
     epsilon_end: float = 0.05
     epsilon_anneal_steps: int = 100_000
     collect_chunk: int = 10
-    time_buckets: int = 4
+    row_buckets: int = 4
 
     def __post_init__(self) -> None:
         counts = ("total_decisions", "chunk_iterations", "eval_episodes", "n_envs", "capacity")
-        for f in (*counts, "collect_chunk", "time_buckets", "epsilon_anneal_steps"):
+        for f in (*counts, "collect_chunk", "row_buckets", "epsilon_anneal_steps"):
             _at_least(f, getattr(self, f), 1)
         for f in ("epsilon_start", "epsilon_end"):
             v = getattr(self, f)
@@ -109,7 +109,7 @@ class TrainConfig:
             epsilon_anneal_steps=self.epsilon_anneal_steps,
             total_updates=max(1, self.total_decisions // per_iteration),
             collect_chunk=self.collect_chunk,
-            time_buckets=self.time_buckets,
+            row_buckets=self.row_buckets,
         )
 
 

@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from qrainbow_jax import acting, losses, replay, targets
+from qrainbow_jax import acting, losses, packing, replay, targets
 from qrainbow_jax.config import LearnerConfig
 from qrainbow_jax.gru import gru_recurrence
 from qrainbow_jax.heads import VectorQHead
@@ -84,9 +84,10 @@ class LoopSettings:
     capacity: buffer size in episodes (PyMARL2: 5000). epsilon_*: linear ε schedule over
     ``epsilon_anneal_steps`` env steps (PyMARL2: 1.0 → 0.05 over 100k). total_updates: the
     length of PER's β annealing (β0 → β_final). collect_chunk: collection steps per chunk
-    (episodes stop being stepped after the chunk in which the last one ended). time_buckets:
-    how many unroll lengths (T/k, 2T/k, .., T) the learner chooses from (``_loss_grads``; each
-    is compiled, so more buckets cost compile time).
+    (episodes stop being stepped after the chunk in which the last one ended). row_buckets:
+    how many row counts (B/k, 2B/k, .., B) the learner packs the sampled episodes into
+    (``_loss_grads``, :mod:`qrainbow_jax.packing`; each is compiled, so more buckets cost
+    compile time).
     """
 
     n_envs: int = 8
@@ -96,7 +97,7 @@ class LoopSettings:
     epsilon_anneal_steps: int = 100_000
     total_updates: int = 10_000
     collect_chunk: int = 10
-    time_buckets: int = 1
+    row_buckets: int = 1
 
     def __post_init__(self) -> None:
         fields = (
@@ -105,7 +106,7 @@ class LoopSettings:
             "epsilon_anneal_steps",
             "total_updates",
             "collect_chunk",
-            "time_buckets",
+            "row_buckets",
         )
         for f in fields:
             v = getattr(self, f)
@@ -339,12 +340,19 @@ def _rows(f, x: jax.Array) -> jax.Array:
 # loss
 
 
-def episode_masks(filled: jax.Array, terminated: jax.Array) -> jax.Array:
-    """mask_t = filled_t · Π_{t'<t}(1 − terminated_t'). bool[..., T] x2 -> f32[..., T]."""
+def episode_masks(
+    filled: jax.Array, terminated: jax.Array, reset: jax.Array | None = None
+) -> jax.Array:
+    """mask_t = filled_t · Π_{t'<t}(1 − terminated_t'). bool[..., T] x2 -> f32[..., T].
+
+    With ``reset`` (bool[..., T], transition t starts an episode) the product runs over the
+    transitions since the last reset only, as in a row of packed episodes.
+    """
     term = terminated.astype(jnp.float32)
-    alive_before = jnp.cumprod(1.0 - term, axis=-1)
-    before = jnp.concatenate([jnp.ones_like(term[..., :1]), alive_before[..., :-1]], axis=-1)
-    return filled.astype(jnp.float32) * before
+    before = jnp.cumsum(term, axis=-1) - term  # terminations before t
+    if reset is not None:
+        before = before - jax.lax.cummax(jnp.where(reset, before, 0.0), axis=before.ndim - 1)
+    return filled.astype(jnp.float32) * (before == 0)
 
 
 def _mix(trainer: Trainer, mixer_params, qs, state, feats):
@@ -367,14 +375,14 @@ def sequence_td(trainer: Trainer, params, target_params, batch: Episode, gamma):
     sw = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
     acts, avail = sw(batch.actions), sw(batch.avail)
     state, feats = sw(batch.state), sw(batch.features)
-    chosen = _take(q[:-1], acts)  # [T, B, N]
+    chosen = _take(q[:-1], jnp.maximum(acts, 0))  # [T, B, N] (−1: an empty packed slot)
     selector = jax.lax.stop_gradient(q[1:]) if cfg.double_q else q_tgt[1:]
     a_next = targets.masked_argmax(selector, avail[1:])
     q_tot, reg = _mix(trainer, params["mixer"], chosen, state[:-1], feats[:-1])
     q_next, _ = _mix(
         trainer, target_params["mixer"], _take(q_tgt[1:], a_next), state[1:], feats[1:]
     )
-    mask = episode_masks(batch.filled, batch.terminated)
+    mask = episode_masks(batch.filled, batch.terminated, batch.reset[:, :-1])
     if cfg.multistep == "td_lambda":
         returns = partial(targets.lambda_returns, gamma=gamma, lam=cfg.td_lambda)
         y = sw(jax.vmap(returns)(batch.reward, batch.terminated, mask, sw(q_next)))
@@ -386,25 +394,53 @@ def sequence_td(trainer: Trainer, params, target_params, batch: Episode, gamma):
     return delta, mask, jnp.where(mask > 0, sw(reg), 0.0)
 
 
-def episode_priorities(delta: jax.Array, mask: jax.Array) -> jax.Array:
-    """Raw PER priority per episode: Σ_t mask|δ| / sqrt(Σ_t mask). f32[B, T] x2 -> f32[B]."""
-    n = jnp.sum(mask, axis=-1)
-    return jnp.sum(mask * jnp.abs(delta), axis=-1) / jnp.sqrt(jnp.maximum(n, 1.0))
+def episode_priorities(
+    delta: jax.Array, mask: jax.Array, slot_episode: jax.Array | None = None, n: int = 0
+) -> jax.Array:
+    """Raw PER priority per episode: Σ_t mask|δ| / sqrt(Σ_t mask). f32[R, T] x2 -> f32[n].
+
+    Without ``slot_episode`` row b is episode b (n = R); with it (i32[R, T], −1 for none) the
+    sums run over the slots of each of the ``n`` sampled episodes (a packed batch).
+    """
+    if slot_episode is None:
+        num, n_steps = jnp.sum(mask * jnp.abs(delta), axis=-1), jnp.sum(mask, axis=-1)
+    else:
+        ids = slot_episode.reshape(-1)
+        num = jax.ops.segment_sum((mask * jnp.abs(delta)).reshape(-1), ids, num_segments=n)
+        n_steps = jax.ops.segment_sum(mask.reshape(-1), ids, num_segments=n)
+    return num / jnp.sqrt(jnp.maximum(n_steps, 1.0))
 
 
-def sequence_loss(params, target_params, batch: Episode, weights, hp: HyperParams, trainer):
-    """Weighted masked sequence loss (module docstring). weights f32[B] -> (loss, aux)."""
+def sequence_loss(
+    params,
+    target_params,
+    batch: Episode,
+    weights,
+    hp: HyperParams,
+    trainer,
+    slot_episode: jax.Array | None = None,
+):
+    """Weighted masked sequence loss (module docstring). weights f32[B] -> (loss, aux).
+
+    ``batch`` is B padded episodes, or packed rows with ``slot_episode`` (i32[R, T]: the
+    sampled episode of each transition slot, −1 for none; :func:`qrainbow_jax.packing.pack`).
+    """
     cfg = trainer.cfg
     delta, mask, reg = sequence_td(trainer, params, target_params, batch, hp.gamma)
     per = jax.vmap(lambda d: losses.td_loss(d, cfg.loss, cfg.huber_delta))(delta.reshape(-1))
     per = per.reshape(delta.shape)
+    if slot_episode is None:
+        slot_w = jnp.broadcast_to(weights[:, None], mask.shape)
+    else:
+        slot_w = jnp.where(slot_episode >= 0, weights[jnp.maximum(slot_episode, 0)], 0.0)
     denom = jnp.maximum(jnp.sum(mask), 1.0)
-    td = jnp.sum(weights[:, None] * mask * per) / denom
+    td = jnp.sum(slot_w * mask * per) / denom
     reg_term = hp.attend_reg_coef * jnp.sum(mask * reg) / denom
+    priorities = episode_priorities(delta, mask, slot_episode, weights.shape[0])
     aux = {
         "td_loss": td,
         "attend_reg": reg_term,
-        "priorities": jax.lax.stop_gradient(episode_priorities(delta, mask)),
+        "priorities": jax.lax.stop_gradient(priorities),
         "td_abs_mean": jnp.sum(mask * jnp.abs(delta)) / denom,
     }
     return td + reg_term, aux
@@ -527,43 +563,36 @@ def _beta(trainer: Trainer, updates: jax.Array) -> jax.Array:
     return r.beta0 + (r.beta_final - r.beta0) * frac
 
 
-def bucket_lengths(trainer: Trainer) -> tuple[int, ...]:
-    """The unroll lengths the learner picks from (``settings.time_buckets`` of them, the last T)."""
-    t, k = trainer.env.episode_limit, trainer.settings.time_buckets
-    return tuple(sorted({-(-t * (i + 1) // k) for i in range(k)}))
-
-
-def prefix(batch: Episode, length: int) -> Episode:
-    """The first ``length`` transitions of every episode (and the observation after them)."""
-    if length == batch.actions.shape[1]:
-        return batch
-    obs_like = ("obs", "state", "features", "avail", "reset")
-    step_like = ("actions", "reward", "terminated", "filled")
-    cut = {f: getattr(batch, f)[:, : length + 1] for f in obs_like}
-    cut.update({f: getattr(batch, f)[:, :length] for f in step_like})
-    return batch.replace(**cut)
+def row_counts(trainer: Trainer) -> tuple[int, ...]:
+    """The packed row counts the learner picks from (``settings.row_buckets`` of them, up to B)."""
+    b, k = trainer.cfg.replay.batch_size, trainer.settings.row_buckets
+    return tuple(sorted({-(-b * (i + 1) // k) for i in range(k)}))
 
 
 def _loss_grads(trainer: Trainer, params, target_params, items: Episode, weights, hp, seed_axis):
-    """value_and_grad of ``sequence_loss``, unrolled only as far as the sampled episodes go.
+    """value_and_grad of ``sequence_loss`` on the sampled episodes packed into rows.
 
-    Episodes are padded to T, but the masked loss, its gradient and the priorities do not
-    depend on steps past the longest sampled episode, so the unroll covers the shortest of
-    ``bucket_lengths`` that holds it (``lax.switch``; with ``seed_axis`` the longest over the
-    seeds, which keeps the switch a real branch under vmap instead of running every length).
+    The B padded episodes are packed head to tail (:mod:`qrainbow_jax.packing`) into the
+    fewest of ``row_counts`` rows that hold them (``lax.switch``; with ``seed_axis`` the most
+    over the seeds, which keeps the switch a real branch under vmap instead of running every
+    count). The loss, gradient and priorities are the padded batch's: only the rows of
+    padding are not unrolled.
     """
     grad_fn = jax.value_and_grad(sequence_loss, has_aux=True)
-    lengths = bucket_lengths(trainer)
-    if len(lengths) == 1:
-        return grad_fn(params, target_params, items, weights, hp, trainer)
-    used = jnp.max(jnp.sum(items.filled.astype(jnp.int32), axis=-1))
+    mask = episode_masks(items.filled, items.terminated)
+    lengths = jnp.sum(items.filled.astype(jnp.int32), axis=-1)
+    placement = packing.plan(lengths, items.reset.shape[1])
+    counts = row_counts(trainer)
+    used = placement.rows_used
     if seed_axis is not None:
         used = jax.lax.pmax(used, seed_axis)
-    idx = jnp.searchsorted(jnp.asarray(lengths), used)  # first length >= used
-    branches = [
-        partial(lambda n, p, tp, it, w: grad_fn(p, tp, prefix(it, n), w, hp, trainer), n)
-        for n in lengths
-    ]
+    idx = jnp.searchsorted(jnp.asarray(counts), used)  # first count >= used
+
+    def branch(rows, p, tp, it, w):
+        packed, slot_episode = packing.pack(it, mask, placement, rows)
+        return grad_fn(p, tp, packed, w, hp, trainer, slot_episode)
+
+    branches = [partial(branch, r) for r in counts]
     return jax.lax.switch(idx, branches, params, target_params, items, weights)
 
 

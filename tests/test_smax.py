@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from functools import partial
 from typing import NamedTuple
 
@@ -383,25 +382,6 @@ def test_gru_recurrence_vjp_matches_autodiff():
     g_ref = jax.grad(partial(loss, plain), argnums=(0, 1, 2, 3))(*args)
     for a, b in zip(g_fast, g_ref, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-
-
-@pytest.mark.slow  # ~30 s cold; buckets are a speed option (the quick profile uses one)
-def test_time_buckets_change_nothing():
-    """Unrolling only the prefix that holds the sampled episodes gives the same update."""
-    one, two = _fake_trainer(), _fake_trainer()
-    two = dataclasses.replace(two, settings=dataclasses.replace(two.settings, time_buckets=2))
-    assert sequence.bucket_lengths(two) == (3, 6)
-    ep = _episodes(jax.random.key(8), end=3, terminal=True)
-
-    def step(tr):
-        r = sequence.init_runner(tr, jax.random.key(0))
-        r = r.replace(buffer=tr.buffer.add(r.buffer, ep))
-        return sequence.learn_step(tr, r, jax.random.key(1), _hp(tr))
-
-    a, b = jax.jit(partial(step, one))(), jax.jit(partial(step, two))()
-    # float rounding only: the gradient sums run over a different number of rows, and the
-    # first Adam step turns a 1e-7 relative gradient difference into ~1e-5 on a parameter
-    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6), a, b)
 
 
 def test_episode_priority_formula():

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.compile_heavy
 TINY = ["--scenario", "smax:3m", "--seeds", "2", "--steps", "300", "--chunk", "2",
         "--eval-every", "2", "--eval-episodes", "4", "--checkpoint-every", "1", "--no-progress",
         "--set", "train.n_envs=2", "--set", "learner.replay.batch_size=2",
-        "--set", "train.capacity=16", "--set", "train.time_buckets=1"]  # fmt: skip
+        "--set", "train.capacity=16", "--set", "train.row_buckets=1"]  # fmt: skip
 
 
 # seed 0 of TINY, iteration by iteration: env steps after it and its loss, computed with

@@ -15,7 +15,9 @@ every ``--eval-every`` chunks, run directories under ``RUNS/<map>/<algo>/``), wh
   seeds], per algorithm and map, beside the paper's Table II on the SMAC map each SMAX map
   stands for (``experiments.paper.SMAC_STAND_IN``: 3m for 2s_vs_1sc, which has a building
   SMAX lacks);
-- ``OUT/smax_winrates.json``: ``{"maps": {MAP: the comparison's JSON}, "command"}``.
+- ``OUT/smax_winrates.json``: ``{"runs": runs_view(...), "maps": {MAP: the comparison's
+  JSON}, "command"}``; ``runs[MAP][ALGO]["seeds"][i]`` holds ``final_test_win_rate`` and the
+  test ``curve`` of seed i.
 
 Everything is resumable as the comparison is: rerun the same command to continue. Training
 settings go through ``--set`` as in ``experiments.train`` (``--set train.n_envs=4``,
@@ -202,6 +204,35 @@ def figure(results: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
+def runs_view(results: dict[str, dict]) -> dict[str, dict]:
+    """``{MAP: {ALGO: {"seeds": [{"seed", "final_test_win_rate", "final_test_return",
+    "curve": {"env_steps", "test_win_rate", "test_return"}}], "env_steps"}}}``: per seed its
+    final greedy test and its test curve on the comparison's grid (null before its first test
+    or past its last env step)."""
+    view: dict[str, dict] = {}
+    for m, res in results.items():
+        view[m] = {}
+        for algo, rec in res["algos"].items():
+            curves = rec.get("curves", {})
+            grid = curves.get("decisions", [])
+            seeds = []
+            for i, seed in enumerate(rec["seeds"]):
+                curve = {"env_steps": grid}
+                for name, key in (
+                    ("test_win_rate", "win_rate"),
+                    ("test_return", "return"),
+                ):
+                    curve[name] = curves[key][i] if key in curves else []
+                seeds.append({
+                    "seed": seed,
+                    "final_test_win_rate": rec["win_rate"][i],
+                    "final_test_return": rec["return"][i],
+                    "curve": curve,
+                })  # fmt: skip
+            view[m][algo] = {"seeds": seeds, "env_steps": rec.get("decisions", [])}
+    return view
+
+
 def write(args: argparse.Namespace, command: str) -> dict:
     """(Re)write OUT/smax_winrates.{json,md,png} from the maps' comparison files."""
     results = {}
@@ -211,7 +242,7 @@ def write(args: argparse.Namespace, command: str) -> dict:
             results[m] = json.loads(path.read_text())
     if not results:
         raise FileNotFoundError(f"no comparison results for {args.maps} under {args.out}")
-    out = {"maps": results, "command": command}
+    out = {"runs": runs_view(results), "maps": results, "command": command}
     rdir.write_json(args.out / "smax_winrates.json", out)
     (args.out / "smax_winrates.md").write_text(table(results))
     figure(results, args.out / "smax_winrates.png")

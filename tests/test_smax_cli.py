@@ -139,7 +139,12 @@ def test_smac_curves_draws_the_maps_from_their_comparisons_and_resumes_without_t
     assert {
         p: p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("*") if p.is_file()
     } == mtimes
-    assert json.loads((res / "smax_winrates.json").read_text())["maps"]["3m"] == one
+    both = json.loads((res / "smax_winrates.json").read_text())
+    assert both["maps"]["3m"] == one
+    seed1 = both["runs"]["3m"]["qrainbow"]["seeds"][1]
+    assert seed1["seed"] == 1 and seed1["final_test_win_rate"] == rec["win_rate"][1]
+    assert seed1["curve"]["test_win_rate"] == rec["curves"]["win_rate"][1]
+    assert len(seed1["curve"]["env_steps"]) == len(seed1["curve"]["test_win_rate"])
 
 
 @pytest.mark.parametrize(

@@ -93,11 +93,11 @@ def bench_breakdown(args, trainer) -> dict:
     """Seconds per call of one ``collect`` (n_envs episodes) and one ``learn_step`` (1 seed)."""
     import jax
 
-    from qrainbow_jax import sequence
+    from qrainbow_jax import episodes, sequence
     from qrainbow_jax.learner import HyperParams
 
     runner = sequence.init_runner(trainer, jax.random.key(1))
-    col = jax.jit(lambda p, k: sequence.collect(trainer, p, k, 1.0, args.envs))
+    col = jax.jit(lambda p, k: episodes.collect(trainer, p, k, 1.0, args.envs))
     eps = col(runner.params, jax.random.key(2))
     buf = runner.buffer
     for _ in range(-(-args.batch // args.envs)):

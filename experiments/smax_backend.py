@@ -30,7 +30,7 @@ from flax import struct
 from experiments.program import MEMBER_AXIS
 from experiments.settings import SMAX_PREFIX
 from qrainbow_jax import config as qc
-from qrainbow_jax import sequence
+from qrainbow_jax import episodes, sequence
 from qrainbow_jax.learner import HyperParams
 
 # iql_sim is the robot task's baseline (per-robot macro-action transitions)
@@ -224,7 +224,7 @@ class SmaxTrainer:
 
     def evaluate(self, runner: Runner, key: jax.Array, n_episodes: int) -> dict[str, jax.Array]:
         """Greedy test episodes: per episode ``won``, ``return``, ``length`` f32[n_episodes]."""
-        eps = sequence.collect(self.seq, runner.inner.params, key, 0.0, n_episodes, MEMBER_AXIS)
+        eps = episodes.collect(self.seq, runner.inner.params, key, 0.0, n_episodes, MEMBER_AXIS)
         return {
             "won": eps.won.astype(jnp.float32),
             "return": jnp.sum(eps.reward, axis=-1),

@@ -1,28 +1,12 @@
-"""Episode items, the sequence (RNN) loss and the episode training loop (docs/algorithm.md §6).
+"""The SMAX learner's episode training loop (docs/algorithm.md §6), PyMARL2-style.
 
 The SMAC-like task (SMAX, ``qrainbow_jax.smax``) trains recurrent agents on whole sampled
-episodes, PyMARL2-style. Everything here is a pure function of explicit arguments; the static
-parts (modules, config, env, buffer functions) ride in the frozen ``Trainer``.
-
-Layout of one ``Episode`` item (T = episode_limit transitions, N agents, A actions)
-----------------------------------------------------------------------------------------
-obs f32[T+1, N, O], state f32[T+1, S], features f32[T+1, N, U], avail bool[T+1, N, A]
-    (index T is the observation after the last possible step), actions i32[T, N],
-reward f32[T], terminated bool[T] (post-step TRUE termination of transition t: no bootstrap),
-filled bool[T] (transition t is real), reset bool[T+1] (pre-step flag: the RNN hidden state is
-zeroed before observation t is consumed), won bool[].
-
-Done alignment (guards JaxMARL issue #119): ``reset`` and ``terminated`` are two flags. The
-unroll resets on ``reset[t]``; the target of transition t bootstraps from step t+1 unless
-``terminated[t]``. A time-limit end is not terminal (SMAX truncation bootstraps).
-
-Loss (docs/algorithm.md §6), with mask_t = filled_t · Π_{t'<t} (1 − terminated_t'):
-    δ_{b,t} = Q_tot(τ_t, a_t, s_t) − [r_t + γ (1 − term_t) Q⁻_tot(τ_{t+1}, a*_{t+1}, s_{t+1})]
-    or, with ``multistep="td_lambda"``, Q_tot − G^λ_t (``targets.lambda_returns``: the
-    λ-return over the episode, Q⁻_tot as above at every step)
-    L = Σ_b w_b Σ_t mask δ² / Σ mask + attend_reg_coef · Σ mask·reg / Σ mask
-    p_b = Σ_t mask |δ| / sqrt(Σ_t mask)    (PyMARL2 nq_learner; the buffer adds ε_p)
-a* is the online masked argmax (double Q) or the target one.
+episodes. Everything here is a pure function of explicit arguments; the static parts
+(modules, config, env, buffer functions) ride in the frozen ``Trainer``. The pieces live
+beside it: the items and their collection in :mod:`qrainbow_jax.episodes`, the agents'
+Q-values over episodes in :mod:`qrainbow_jax.unroll`, the loss in
+:mod:`qrainbow_jax.episode_loss` and the packing of sampled episodes into rows in
+:mod:`qrainbow_jax.packing`.
 
 Public API
 ----------
@@ -30,10 +14,9 @@ Public API
 ``train_iteration(trainer, runner, hp, seed_axis, active) -> (runner, metrics)``: collect
     ``settings.n_envs`` episodes ε-greedily → add → one learning step → target check (the
     iteration ``experiments.smax_backend`` scans in the training CLI's chunks).
-``collect(trainer, params, key, epsilon, n_episodes, seed_axis) -> Episode`` (ε 0: greedy tests).
+``learn_step(trainer, runner, key, hp, seed_axis)``: sample, one optimiser step, priorities.
 ``train_until(trainer, runner, target_steps, hp, seed_axis)``: iterations until a step count
     (the throughput benchmark's loop).
-``episode_masks``, ``sequence_td``, ``sequence_loss``, ``episode_priorities``: the loss pieces.
 Seeds are a vmap axis; name it and pass the name, which keeps the loop predicates unbatched:
 ``jax.jit(jax.vmap(partial(train_until, trainer, seed_axis="seed"), (0, None), axis_name="seed"))``.
 """
@@ -50,30 +33,14 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from qrainbow_jax import acting, losses, packing, replay, targets
+from qrainbow_jax import acting, packing, replay
 from qrainbow_jax.config import LearnerConfig
-from qrainbow_jax.gru import gru_recurrence
-from qrainbow_jax.heads import VectorQHead
+from qrainbow_jax.episode_loss import episode_masks, sequence_loss
+from qrainbow_jax.episodes import Episode, collect, example_episode
 from qrainbow_jax.learner import HyperParams, build_mixer, make_optimiser
-from qrainbow_jax.networks import GRUAgent, MLPAgent, agent_inputs
+from qrainbow_jax.networks import GRUAgent, MLPAgent
 from qrainbow_jax.pytree import tree_where
 from qrainbow_jax.smax import SmaxEnv
-
-
-@struct.dataclass
-class Episode:
-    """One padded episode (see the module docstring for shapes)."""
-
-    obs: jax.Array
-    state: jax.Array
-    features: jax.Array
-    avail: jax.Array
-    actions: jax.Array
-    reward: jax.Array
-    terminated: jax.Array
-    filled: jax.Array
-    reset: jax.Array
-    won: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,24 +162,6 @@ def _input_dim(trainer: Trainer) -> int:
     return env.obs_dim + env.n_agents * net.obs_agent_id + env.n_actions * net.obs_last_action
 
 
-def _example_episode(trainer: Trainer) -> Episode:
-    env = trainer.env
-    t, n = env.episode_limit, env.n_agents
-    f32, b = jnp.float32, jnp.bool_
-    return Episode(
-        obs=jnp.zeros((t + 1, n, env.obs_dim), f32),
-        state=jnp.zeros((t + 1, env.state_dim), f32),
-        features=jnp.zeros((t + 1, n, env.unit_dim), f32),
-        avail=jnp.zeros((t + 1, n, env.n_actions), b),
-        actions=jnp.zeros((t, n), jnp.int32),
-        reward=jnp.zeros((t,), f32),
-        terminated=jnp.zeros((t,), b),
-        filled=jnp.zeros((t,), b),
-        reset=jnp.zeros((t + 1,), b),
-        won=jnp.zeros((), b),
-    )
-
-
 def init_params(trainer: Trainer, key: jax.Array) -> dict[str, Any]:
     """Fresh {"agents", "mixer"} parameters (explicit key)."""
     env = trainer.env
@@ -239,317 +188,11 @@ def init_runner(trainer: Trainer, key: jax.Array) -> RunnerState:
         params=params,
         target_params=jax.tree.map(jnp.array, params),
         opt_state=make_optimiser(trainer.cfg).init(params),
-        buffer=trainer.buffer.init(_example_episode(trainer)),
+        buffer=trainer.buffer.init(example_episode(trainer.env)),
         key=k_run,
         env_steps=zero,
         episodes=zero + 0,
         updates=zero + 0,
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# agent forward
-
-
-def _inputs(trainer: Trainer, obs: jax.Array, last_action: jax.Array) -> jax.Array:
-    """obs f32[..., N, O], last_action i32[..., N] (−1 = none) -> f32[..., N, I]."""
-    env, net = trainer.env, trainer.cfg.network
-    n = env.n_agents
-    ids = jnp.broadcast_to(jnp.arange(n), obs.shape[:-1])
-    x = agent_inputs(obs, ids, n) if net.obs_agent_id else obs
-    if net.obs_last_action:
-        x = jnp.concatenate([x, jax.nn.one_hot(last_action, env.n_actions, dtype=x.dtype)], -1)
-    return x
-
-
-def agent_step(trainer: Trainer, agent_params, hidden, obs, last_action, reset):
-    """One decision step. hidden f32[..., N, H], reset bool[...] -> (hidden', q f32[..., N, A])."""
-    x = _inputs(trainer, obs, last_action)
-    if not trainer.recurrent:
-        q, _ = trainer.agent.apply(agent_params, x)
-        return hidden, q
-    r = jnp.broadcast_to(reset[..., None], x.shape[:-1])
-    hidden, (q, _) = trainer.agent.apply(agent_params, hidden, x, r)
-    return hidden, q
-
-
-def unroll_q(trainer: Trainer, agent_params, batch: Episode) -> jax.Array:
-    """Q over whole episodes, time-major. batch [B, ...] -> q f32[T+1, B, N, A].
-
-    The GRU starts from zeros and resets on ``batch.reset[:, t]`` before consuming obs t.
-    Only the recurrence runs inside ``lax.scan`` (``gru_recurrence``); the input layer, the
-    GRU's input-side gates and the head act on all T+1 steps at once as 2-D matmuls over
-    rows (see ``_rows``). The input layer runs on the batch-major observations with fc1's
-    kernel split by input part (``_fc1``), so neither the wide observations are transposed
-    nor the agent-id / last-action one-hots concatenated to them: the same function as
-    stepping ``GRUAgent`` (tested) at a fraction of the cost on XLA:CPU.
-    """
-    acts = batch.actions  # [B, T, N]
-    last = jnp.concatenate([jnp.full_like(acts[:, :1], -1), acts], axis=1)  # [B, T+1, N]
-    if not trainer.recurrent:
-        x = _inputs(trainer, batch.obs, last)  # [B, T+1, N, I]
-        return jnp.swapaxes(_rows(lambda r: trainer.agent.apply(agent_params, r)[0], x), 0, 1)
-    p = agent_params["params"]
-    g = p["gru"]
-    e = jnp.swapaxes(_fc1(trainer, p["fc1"], batch.obs, last), 0, 1)  # [T+1, B, N, H]
-    lead = e.shape[:-1]
-    w_i = jnp.concatenate([g[k]["kernel"] for k in ("ir", "iz", "in")], axis=-1)
-    b_i = jnp.concatenate([g[k]["bias"] for k in ("ir", "iz", "in")], axis=-1)
-    xi = (e.reshape(-1, e.shape[-1]) @ w_i).reshape(lead[0], -1, w_i.shape[-1])  # bias: in-loop
-    w_h = jnp.concatenate([g[k]["kernel"] for k in ("hr", "hz", "hn")], axis=-1)
-    resets = jnp.repeat(jnp.swapaxes(batch.reset, 0, 1), lead[2], axis=1)  # [T+1, B·N]
-    hs = gru_recurrence(w_h, b_i, g["hn"]["bias"], xi, resets)  # [T+1, B·N, H], rows (b, n)
-    agent = trainer.agent
-    head = VectorQHead(agent.n_actions, agent.dueling, agent.noisy, agent.sigma0, agent.n_quantiles)
-    q = head.apply({"params": p["head"]}, hs.reshape(-1, hs.shape[-1]))
-    return q.reshape(*lead, *q.shape[1:])
-
-
-def _fc1(trainer: Trainer, p, obs: jax.Array, last: jax.Array) -> jax.Array:
-    """ReLU(fc1([obs, one_hot(id), one_hot(last)])) without building the concatenation.
-
-    obs f32[..., N, O], last i32[..., N] -> f32[..., N, H]. The kernel's rows split by input
-    part: obs rows as one 2-D matmul, the id rows added per agent (one_hot(i) · W = W[i]) and
-    the last-action rows as a one-hot matmul (all zeros for "none"): the same value as
-    ``agent_inputs`` then Dense, up to float rounding.
-    """
-    env, net = trainer.env, trainer.cfg.network
-    n, o = env.n_agents, env.obs_dim
-    k = p["kernel"]
-    y = _rows(lambda r: r @ k[:o], obs)
-    if net.obs_agent_id:
-        y = y + k[o : o + n]
-    if net.obs_last_action:
-        w_a = k[o + n * net.obs_agent_id :]
-        y = y + _rows(lambda r: r @ w_a, jax.nn.one_hot(last, env.n_actions, dtype=obs.dtype))
-    return jax.nn.relu(y + p["bias"])
-
-
-def _rows(f, x: jax.Array) -> jax.Array:
-    """``f`` on x f32[..., I] flattened to 2-D rows, reshaped back: f32[..., *out].
-
-    XLA:CPU computes a Dense kernel's gradient over a 4-D input (a dot contracting three axes)
-    about 6x slower than over the same rows as one 2-D matrix (measured: 79 vs 13 ms for
-    fc1 on a 3s5z batch).
-    """
-    y = f(x.reshape(-1, x.shape[-1]))
-    return y.reshape(*x.shape[:-1], *y.shape[1:])
-
-
-# --------------------------------------------------------------------------------------------
-# loss
-
-
-def episode_masks(
-    filled: jax.Array, terminated: jax.Array, reset: jax.Array | None = None
-) -> jax.Array:
-    """mask_t = filled_t · Π_{t'<t}(1 − terminated_t'). bool[..., T] x2 -> f32[..., T].
-
-    With ``reset`` (bool[..., T], transition t starts an episode) the product runs over the
-    transitions since the last reset only, as in a row of packed episodes.
-    """
-    term = terminated.astype(jnp.float32)
-    before = jnp.cumsum(term, axis=-1) - term  # terminations before t
-    if reset is not None:
-        before = before - jax.lax.cummax(jnp.where(reset, before, 0.0), axis=before.ndim - 1)
-    return filled.astype(jnp.float32) * (before == 0)
-
-
-def _mix(trainer: Trainer, mixer_params, qs, state, feats):
-    """qs f32[T, B, N], state f32[T, B, S], feats f32[T, B, N, U] -> (q_tot, reg) f32[T, B]."""
-    t, b = qs.shape[:2]
-    flat = lambda x: x.reshape(t * b, *x.shape[2:])  # noqa: E731
-    q_tot, aux = trainer.mixer.apply(mixer_params, flat(qs), flat(state), flat(feats))
-    return q_tot.reshape(t, b), aux["attend_reg"].reshape(t, b)
-
-
-def _take(q: jax.Array, a: jax.Array) -> jax.Array:
-    return jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]
-
-
-def sequence_td(trainer: Trainer, params, target_params, batch: Episode, gamma):
-    """TD errors of every transition. batch [B, ...] -> (δ f32[B, T], mask f32[B, T], reg)."""
-    cfg = trainer.cfg
-    q = unroll_q(trainer, params["agents"], batch)  # [T+1, B, N, A]
-    q_tgt = jax.lax.stop_gradient(unroll_q(trainer, target_params["agents"], batch))
-    sw = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
-    acts, avail = sw(batch.actions), sw(batch.avail)
-    state, feats = sw(batch.state), sw(batch.features)
-    chosen = _take(q[:-1], jnp.maximum(acts, 0))  # [T, B, N] (−1: an empty packed slot)
-    selector = jax.lax.stop_gradient(q[1:]) if cfg.double_q else q_tgt[1:]
-    a_next = targets.masked_argmax(selector, avail[1:])
-    q_tot, reg = _mix(trainer, params["mixer"], chosen, state[:-1], feats[:-1])
-    q_next, _ = _mix(
-        trainer, target_params["mixer"], _take(q_tgt[1:], a_next), state[1:], feats[1:]
-    )
-    mask = episode_masks(batch.filled, batch.terminated, batch.reset[:, :-1])
-    if cfg.multistep == "td_lambda":
-        returns = partial(targets.lambda_returns, gamma=gamma, lam=cfg.td_lambda)
-        y = sw(jax.vmap(returns)(batch.reward, batch.terminated, mask, sw(q_next)))
-    else:
-        term = sw(batch.terminated).astype(jnp.float32)
-        y = sw(batch.reward) + gamma * (1.0 - term) * q_next
-    delta = q_tot - jax.lax.stop_gradient(y)
-    delta = jnp.where(mask > 0, sw(delta), 0.0)  # padding never carries values (no NaN leaks)
-    return delta, mask, jnp.where(mask > 0, sw(reg), 0.0)
-
-
-def episode_priorities(
-    delta: jax.Array, mask: jax.Array, slot_episode: jax.Array | None = None, n: int = 0
-) -> jax.Array:
-    """Raw PER priority per episode: Σ_t mask|δ| / sqrt(Σ_t mask). f32[R, T] x2 -> f32[n].
-
-    Without ``slot_episode`` row b is episode b (n = R); with it (i32[R, T], −1 for none) the
-    sums run over the slots of each of the ``n`` sampled episodes (a packed batch).
-    """
-    if slot_episode is None:
-        num, n_steps = jnp.sum(mask * jnp.abs(delta), axis=-1), jnp.sum(mask, axis=-1)
-    else:
-        ids = slot_episode.reshape(-1)
-        num = jax.ops.segment_sum((mask * jnp.abs(delta)).reshape(-1), ids, num_segments=n)
-        n_steps = jax.ops.segment_sum(mask.reshape(-1), ids, num_segments=n)
-    return num / jnp.sqrt(jnp.maximum(n_steps, 1.0))
-
-
-def sequence_loss(
-    params,
-    target_params,
-    batch: Episode,
-    weights,
-    hp: HyperParams,
-    trainer,
-    slot_episode: jax.Array | None = None,
-):
-    """Weighted masked sequence loss (module docstring). weights f32[B] -> (loss, aux).
-
-    ``batch`` is B padded episodes, or packed rows with ``slot_episode`` (i32[R, T]: the
-    sampled episode of each transition slot, −1 for none; :func:`qrainbow_jax.packing.pack`).
-    """
-    cfg = trainer.cfg
-    delta, mask, reg = sequence_td(trainer, params, target_params, batch, hp.gamma)
-    per = jax.vmap(lambda d: losses.td_loss(d, cfg.loss, cfg.huber_delta))(delta.reshape(-1))
-    per = per.reshape(delta.shape)
-    if slot_episode is None:
-        slot_w = jnp.broadcast_to(weights[:, None], mask.shape)
-    else:
-        slot_w = jnp.where(slot_episode >= 0, weights[jnp.maximum(slot_episode, 0)], 0.0)
-    denom = jnp.maximum(jnp.sum(mask), 1.0)
-    td = jnp.sum(slot_w * mask * per) / denom
-    reg_term = hp.attend_reg_coef * jnp.sum(mask * reg) / denom
-    priorities = episode_priorities(delta, mask, slot_episode, weights.shape[0])
-    aux = {
-        "td_loss": td,
-        "attend_reg": reg_term,
-        "priorities": jax.lax.stop_gradient(priorities),
-        "td_abs_mean": jnp.sum(mask * jnp.abs(delta)) / denom,
-    }
-    return td + reg_term, aux
-
-
-# --------------------------------------------------------------------------------------------
-# acting and episodes
-
-
-def _episode_step(trainer: Trainer, params, epsilon, carry, inp):
-    """One env step of one episode inside ``lax.scan`` (records the pre-step data)."""
-    env_state, ob, hidden, last, done_before = carry
-    t, key = inp
-    k_act, k_env = jax.random.split(key)
-    hidden, q = agent_step(trainer, params["agents"], hidden, ob.obs, last, t == 0)
-    n = trainer.env.n_agents
-    decide = jnp.ones((n,), jnp.bool_)
-    mask = ob.action_mask
-    a = acting.select_from_q(q, mask, decide, jnp.zeros((n,), jnp.int32), epsilon, k_act)
-    ob2, env_state, _, terminated, truncated, info = trainer.env.step_env(k_env, env_state, a)
-    filled = ~done_before
-    reward = jnp.where(filled, info["team_reward"], 0.0)
-    rec = (ob, a, reward, terminated & filled, filled, t == 0, info["won"] & filled)
-    return (env_state, ob2, hidden, a, done_before | terminated | truncated), rec
-
-
-def _chunk_len(limit: int, chunk: int) -> int:
-    """The largest divisor of ``limit`` that is <= ``chunk`` (the collection scan length)."""
-    return max(d for d in range(1, min(limit, chunk) + 1) if limit % d == 0)
-
-
-def _bcast(mask: jax.Array, x: jax.Array) -> jax.Array:
-    """``mask`` with trailing singleton axes to broadcast against ``x``."""
-    return mask.reshape(*mask.shape, *(1,) * (x.ndim - mask.ndim))
-
-
-def collect(
-    trainer: Trainer,
-    params,
-    key: jax.Array,
-    epsilon,
-    n_episodes: int,
-    seed_axis: str | None = None,
-) -> Episode:
-    """``n_episodes`` ε-greedy episodes from ``reset`` in parallel, padded to T = episode_limit.
-
-    Time runs in chunks of ``settings.collect_chunk`` steps (a ``lax.scan`` over the vmapped
-    episodes) inside a ``while_loop`` that stops after the chunk in which the last episode
-    ended, so padding costs at most one chunk instead of T − length steps. ``seed_axis``
-    names the caller's vmap axis over seeds: the stop test then waits for every seed
-    (``lax.pmax``), which keeps the loop predicate unbatched (a batched predicate would make
-    XLA select every carried record at every chunk). Padded transitions are zeros with
-    ``filled`` False; the per-step keys are those of one fixed-length scan, so the real steps
-    do not depend on the chunking.
-    """
-    env = trainer.env
-    n, t_max = env.n_agents, env.episode_limit
-    length = _chunk_len(t_max, trainer.settings.collect_chunk)
-    n_chunks = t_max // length
-    keys = jax.random.split(key, n_episodes)
-    k_reset, k_steps = jax.vmap(jax.random.split, out_axes=1)(keys)
-    ob, env_state = jax.vmap(env.reset)(k_reset)
-    step_keys = jax.vmap(lambda k: jax.random.split(k, t_max))(k_steps)  # [E, T]
-    step_keys = jnp.swapaxes(step_keys, 0, 1).reshape(n_chunks, length, n_episodes)
-    hidden = jnp.zeros((n_episodes, n, trainer.cfg.network.hidden_dim), jnp.float32)
-    last = jnp.full((n_episodes, n), -1, jnp.int32)
-    carry = (env_state, ob, hidden, last, jnp.zeros((n_episodes,), jnp.bool_))
-    one = jax.vmap(partial(_episode_step, trainer, params, epsilon), in_axes=(0, (None, 0)))
-
-    def chunk(c, i):
-        return jax.lax.scan(one, c, (i * length + jnp.arange(length), step_keys[i]))
-
-    rec_shape = jax.eval_shape(chunk, carry, 0)[1]
-    recs = jax.tree.map(lambda x: jnp.zeros((t_max, *x.shape[1:]), x.dtype), rec_shape)
-
-    def cond(s):
-        i, c, _ = s
-        running = ~jnp.all(c[4])
-        if seed_axis is not None:
-            running = jax.lax.pmax(running.astype(jnp.int32), seed_axis) > 0
-        return (i < n_chunks) & running
-
-    def body(s):
-        i, c, r = s
-        c, new = chunk(c, i)
-        real = new[4]  # filled f32[L, E]: zero the padding (the same under any seed layout)
-        new = jax.tree.map(lambda x: jnp.where(_bcast(real, x), x, jnp.zeros_like(x)), new)
-        put = lambda big, x: jax.lax.dynamic_update_slice_in_dim(big, x, i * length, 0)  # noqa: E731
-        return i + 1, c, jax.tree.map(put, r, new)
-
-    i_end, (_, last_ob, _, _, _), rec = jax.lax.while_loop(cond, body, (0, carry, recs))
-    obs_seq, acts, rew, term, filled, reset, won = jax.tree.map(
-        lambda x: jnp.swapaxes(x, 0, 1), rec
-    )
-    # the observation after step T-1 is real only where the episode ran that far
-    ran = (i_end == n_chunks) & filled[:, -1]
-    last_ob = jax.tree.map(lambda x: jnp.where(_bcast(ran, x), x, jnp.zeros_like(x)), last_ob)
-    cat = lambda seq, end: jnp.concatenate([seq, end[:, None]], axis=1)  # noqa: E731
-    return Episode(
-        obs=cat(obs_seq.obs, last_ob.obs),
-        state=cat(obs_seq.state, last_ob.state),
-        features=cat(obs_seq.features, last_ob.features),
-        avail=cat(obs_seq.action_mask, last_ob.action_mask),
-        actions=acts,
-        reward=rew,
-        terminated=term,
-        filled=filled,
-        reset=cat(reset, jnp.zeros((n_episodes,), jnp.bool_)),
-        won=jnp.any(won, axis=1),
     )
 
 

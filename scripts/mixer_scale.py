@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qrainbow_jax import episodes, rollout
 from qrainbow_jax import learner as L
-from qrainbow_jax import rollout
 
 
 def mixer_figures(learner_state, batch) -> dict[str, float]:
@@ -118,7 +118,7 @@ def qmix_gain_at_init(map_name: str, inits: int = 4) -> dict[str, float]:
     settings = sequence.LoopSettings(n_envs=8, capacity=256)
     tr = sequence.build_trainer(preset("qmix", task="smac"), env, settings)
     params = sequence.init_params(tr, jax.random.key(1))
-    ep = jax.jit(lambda k: sequence.collect(tr, params, k, 1.0, 16))(jax.random.key(2))
+    ep = jax.jit(lambda k: episodes.collect(tr, params, k, 1.0, 16))(jax.random.key(2))
     filled = np.asarray(ep.filled).astype(bool)
     states = jnp.asarray(np.asarray(ep.state)[:, :-1][filled])
     feats = jnp.asarray(np.asarray(ep.features)[:, :-1][filled])

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qrainbow_jax import packing, sequence
+from qrainbow_jax import episode_loss, episodes, packing, sequence
 from qrainbow_jax.config import preset
 from qrainbow_jax.learner import HyperParams
 from qrainbow_jax.smax import SmaxEnv
@@ -30,13 +30,13 @@ def _trainer(algo: str, **over) -> sequence.Trainer:
     return sequence.build_trainer(cfg, env, sequence.LoopSettings(n_envs=1, capacity=B))
 
 
-def _episodes(key) -> sequence.Episode:
+def _episodes(key) -> episodes.Episode:
     ks = jax.random.split(key, 6)
     t = jnp.arange(T)
     ends = jnp.asarray(ENDS)[:, None]
     filled = t[None] < ends
     term = (t[None] == ends - 1) & jnp.asarray(TERMINAL)[:, None]
-    return sequence.Episode(
+    return episodes.Episode(
         obs=jax.random.normal(ks[0], (B, T + 1, N, O)),
         state=jax.random.normal(ks[1], (B, T + 1, S)),
         features=jax.random.normal(ks[2], (B, T + 1, N, U)),
@@ -67,7 +67,7 @@ def test_first_fit_decreasing_placement():
 
 def test_packed_rows_separate_episodes():
     ep = _episodes(jax.random.key(0))
-    mask = sequence.episode_masks(ep.filled, ep.terminated)
+    mask = episode_loss.episode_masks(ep.filled, ep.terminated)
     p = packing.plan(jnp.sum(ep.filled, -1), T + 1)
     packed, slot = packing.pack(ep, mask, p, 3)
     # row 1 holds episode 3 (4 transitions) in slots 0-4, then episode 2 (1) in slots 5-6
@@ -79,7 +79,7 @@ def test_packed_rows_separate_episodes():
     np.testing.assert_array_equal(packed.obs[1, 6], ep.obs[2, 1])  # its last observation
     np.testing.assert_array_equal(packed.terminated[1], [0, 0, 0, 0, 0, 1])
     # packed masks equal the padded ones, transition for transition
-    packed_mask = sequence.episode_masks(packed.filled, packed.terminated, packed.reset[:, :-1])
+    packed_mask = episode_loss.episode_masks(packed.filled, packed.terminated, packed.reset[:, :-1])
     assert float(jnp.sum(packed_mask)) == float(jnp.sum(mask)) == sum(ENDS)
 
 
@@ -87,8 +87,9 @@ def test_reset_restarts_the_termination_product():
     filled = jnp.array([1, 1, 0, 1, 1, 1], bool)
     term = jnp.array([0, 1, 0, 0, 1, 0], bool)
     reset = jnp.array([1, 0, 0, 1, 0, 0], bool)
-    np.testing.assert_array_equal(sequence.episode_masks(filled, term), [1, 1, 0, 0, 0, 0])
-    np.testing.assert_array_equal(sequence.episode_masks(filled, term, reset), [1, 1, 0, 1, 1, 0])
+    masks = episode_loss.episode_masks
+    np.testing.assert_array_equal(masks(filled, term), [1, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(masks(filled, term, reset), [1, 1, 0, 1, 1, 0])
 
 
 @pytest.mark.parametrize(
@@ -102,9 +103,9 @@ def test_packed_loss_gradient_and_priorities_equal_padded(algo, over):
     ep = _episodes(jax.random.key(2))
     w = jnp.linspace(0.2, 1.0, B)
     hp = HyperParams.from_config(tr.cfg)
-    f = jax.value_and_grad(sequence.sequence_loss, has_aux=True)
+    f = jax.value_and_grad(episode_loss.sequence_loss, has_aux=True)
     (loss, aux), grads = f(params, target, ep, w, hp, tr)
-    mask = sequence.episode_masks(ep.filled, ep.terminated)
+    mask = episode_loss.episode_masks(ep.filled, ep.terminated)
     p = packing.plan(jnp.sum(ep.filled, -1), T + 1)
     for rows in (3, B):
         packed, slot = packing.pack(ep, mask, p, rows)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qrainbow_jax import sequence
+from qrainbow_jax import episode_loss, episodes, sequence, unroll
 from qrainbow_jax.config import preset
 from qrainbow_jax.gru import gru_recurrence
 from qrainbow_jax.smax import SmaxEnv, make_env
@@ -151,12 +151,12 @@ def _fake_trainer(algo="qrainbow", **over):
     return sequence.build_trainer(cfg, env, sequence.LoopSettings(n_envs=2, capacity=4))
 
 
-def _episodes(key, b=2, end=4, terminal=True) -> sequence.Episode:
+def _episodes(key, b=2, end=4, terminal=True) -> episodes.Episode:
     ks = jax.random.split(key, 6)
     avail = jax.random.bernoulli(ks[0], 0.7, (b, T + 1, N, A)).at[..., 0].set(True)
     filled = jnp.arange(T) < end
     term = (jnp.arange(T) == end - 1) & terminal
-    return sequence.Episode(
+    return episodes.Episode(
         obs=jax.random.normal(ks[1], (b, T + 1, N, O)),
         state=jax.random.normal(ks[2], (b, T + 1, S)),
         features=jax.random.normal(ks[3], (b, T + 1, N, 3)),
@@ -175,7 +175,7 @@ def _loss_and_grads(tr, params, batch):
 
     hp = HyperParams.from_config(tr.cfg)
     w = jnp.array([1.0, 0.5])
-    f = jax.value_and_grad(sequence.sequence_loss, has_aux=True)
+    f = jax.value_and_grad(episode_loss.sequence_loss, has_aux=True)
     (loss, aux), g = f(params, jax.tree.map(lambda x: 0.9 * x, params), batch, w, hp, tr)
     return loss, aux["priorities"], g
 
@@ -189,7 +189,7 @@ def fake():
 def test_episode_masks():
     filled = jnp.array([1, 1, 1, 1, 1, 0], bool)
     term = jnp.array([0, 0, 1, 0, 0, 0], bool)
-    np.testing.assert_array_equal(sequence.episode_masks(filled, term), [1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(episode_loss.episode_masks(filled, term), [1, 1, 1, 0, 0, 0])
 
 
 def test_lambda_returns_match_hand_computed_values():
@@ -291,10 +291,10 @@ def test_done_alignment_rnn_reset():
     # compare the recurrent part through Q with the last-action input switched off
     tr2 = _fake_trainer(network__obs_last_action=False)
     p2 = sequence.init_params(tr2, jax.random.key(5))
-    q = sequence.unroll_q(tr2, p2["agents"], reset3)
-    q_tail = sequence.unroll_q(tr2, p2["agents"], tail)
+    q = unroll.unroll_q(tr2, p2["agents"], reset3)
+    q_tail = unroll.unroll_q(tr2, p2["agents"], tail)
     np.testing.assert_allclose(q[3:], q_tail, rtol=1e-5, atol=1e-6)
-    q_noreset = sequence.unroll_q(tr2, p2["agents"], ep)
+    q_noreset = unroll.unroll_q(tr2, p2["agents"], ep)
     assert not np.allclose(q_noreset[3:], q_tail)
 
 
@@ -303,11 +303,11 @@ def test_unroll_q_matches_stepping_the_agent(fake):
     tr, params = fake
     ep = _episodes(jax.random.key(6), end=T, terminal=False)
     ep = ep.replace(reset=ep.reset.at[:, 3].set(True))
-    q = sequence.unroll_q(tr, params["agents"], ep)
+    q = unroll.unroll_q(tr, params["agents"], ep)
     last = jnp.concatenate([jnp.full_like(ep.actions[:, :1], -1), ep.actions], axis=1)
     h = jnp.zeros((2, N, tr.cfg.network.hidden_dim))
     for t in range(T + 1):
-        h, q_t = sequence.agent_step(
+        h, q_t = unroll.agent_step(
             tr, params["agents"], h, ep.obs[:, t], last[:, t], ep.reset[:, t]
         )
         np.testing.assert_allclose(q[t], q_t, rtol=1e-5, atol=1e-5)
@@ -318,7 +318,7 @@ def _stepped_unroll(tr, agent_params, batch):
     last = jnp.concatenate([jnp.full_like(batch.actions[:, :1], -1), batch.actions], axis=1)
 
     def step(h, t):
-        return sequence.agent_step(
+        return unroll.agent_step(
             tr, agent_params, h, batch.obs[:, t], last[:, t], batch.reset[:, t]
         )
 
@@ -338,7 +338,7 @@ def test_sequence_gradients_match_autodiff_of_stepping_the_agent(algo, monkeypat
     ep = _episodes(jax.random.key(12), end=5, terminal=False)
     ep = ep.replace(reset=ep.reset.at[0, 3].set(True))
     fast = jax.jit(partial(_loss_and_grads, tr))(params, ep)
-    monkeypatch.setattr(sequence, "unroll_q", _stepped_unroll)
+    monkeypatch.setattr(episode_loss, "unroll_q", _stepped_unroll)
     ref = jax.jit(partial(_loss_and_grads, tr))(params, ep)
     np.testing.assert_allclose(fast[0], ref[0], rtol=1e-5)
     np.testing.assert_allclose(fast[1], ref[1], rtol=1e-5, atol=1e-6)
@@ -387,7 +387,7 @@ def test_gru_recurrence_vjp_matches_autodiff():
 def test_episode_priority_formula():
     delta = jnp.array([[1.0, -2.0, 3.0, 9.0]])
     mask = jnp.array([[1.0, 1.0, 1.0, 0.0]])
-    np.testing.assert_allclose(sequence.episode_priorities(delta, mask), [6.0 / np.sqrt(3.0)])
+    np.testing.assert_allclose(episode_loss.episode_priorities(delta, mask), [6.0 / np.sqrt(3.0)])
 
 
 def test_learn_step_vmap_over_seeds_matches_single():
@@ -491,7 +491,7 @@ def test_qrainbow_beats_random_on_3m(env3m):
     m = test(runners, jax.random.split(jax.random.key(12), 2))
     assert int(np.min(np.asarray(runners.inner.env_steps))) >= 100_000
     params0 = jax.tree.map(lambda x: x[0], runners.inner.params)  # ε = 1 ignores them
-    rand = jax.jit(lambda k: sequence.collect(tr.seq, params0, k, 1.0, 64))(keys[0])
+    rand = jax.jit(lambda k: episodes.collect(tr.seq, params0, k, 1.0, 64))(keys[0])
     random_return = float(jnp.mean(jnp.sum(rand.reward, -1)))
     assert float(np.mean(m["return"])) > random_return + 0.3, (m, random_return)
     assert float(np.mean(m["won"])) > float(np.mean(rand.won)) + 0.2

@@ -444,7 +444,7 @@ def expected_config(args: argparse.Namespace, algo: str, sets: Sequence[str]) ->
     cli = {name: getattr(ns, name) for name in st.OPTIONS}
     cli["set"] = st.parse_assignments(ns.set, "--set")
     cli["sweep"] = {}
-    resolved = st.resolve(cli, None, train.load_backend())
+    resolved = st.resolve(cli, None, train.load_backend(ns.scenario))
     return json.loads(json.dumps({k: resolved[k] for k in CONFIG_KEYS}, default=rdir.json_default))
 
 

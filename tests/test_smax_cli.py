@@ -162,3 +162,17 @@ def test_smac_curves_refuses_bad_values_before_writing(tmp_path, capsys, extra, 
     assert smac_curves.main(argv) == smac_curves.EXIT_BAD_OPTIONS
     assert named in capsys.readouterr().err
     assert not (tmp_path / "runs").exists() and not (tmp_path / "res").exists()
+
+
+def test_a_stored_smax_record_is_checked_against_the_smax_configuration():
+    """compare keeps a stored SMAX algorithm by comparing it with what the SMAX backend would
+    run (it used to resolve the scenario with the grid world's backend and stop)."""
+    from experiments import compare
+    from experiments import settings as st
+
+    argv = ["--scenario", "smax:3m", "--algos", "qmix", "--steps", "3000", "--seeds", "2"]
+    args = st.parse_cli(compare.build_parser(), argv)
+    compare._validate(args)  # fills the task's defaults, as compare.main does
+    record = {"config": compare.expected_config(args, "qmix", [])}
+    assert record["config"]["train"]["row_buckets"] == 4
+    assert compare.record_differences(args, "qmix", record)[0] == []

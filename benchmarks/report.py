@@ -110,7 +110,8 @@ def smax() -> str:
         return _missing("smax_winrates.json", "make smac-curves")
     if "maps" in data:
         body = smac_curves.table(data["maps"])
-        return f"Written by `{data['command']}`.\n\n{body}"
+        figure = "![SMAX test win rate against env steps](../benchmarks/results/smax_winrates.png)"
+        return f"Written by `{data['command']}`.\n\n{figure}\n\n{body}"
     text = (RESULTS / "smax_winrates.md").read_text()
     return (
         "The committed `smax_winrates.*` were written by the `smac_curves` command before SMAX "
@@ -135,6 +136,14 @@ def smax_bench_table(data: dict) -> str:
                     f"| {r['env_steps_per_s_total']:.0f} | {r['updates_per_s_per_seed']:.2f} |"
                 )
     settings = ", ".join(f"{k} {v}" for k, v in data.get("settings", {}).items())
+    ref = data.get("reference", {})
+    if "replay_ratio" in data:
+        settings += (
+            f"; replay ratio {data['replay_ratio']:g} transitions per env step (JaxMARL's QMIX "
+            f"reference: {ref.get('jaxmarl_qmix_replay_ratio', 16):g}, "
+            f"{ref['jaxmarl_qmix_3s5z_hidden64_per_seed']['1']:g} env steps/s with one seed "
+            f"on 3s5z, {ref['jaxmarl_qmix_3s5z_hidden64_per_seed']['2']:g} per seed with two)"
+        )
     return "\n".join(lines) + f"\n\n_{settings}; {data.get('machine', '')}_"
 
 

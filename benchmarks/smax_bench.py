@@ -4,7 +4,8 @@
         [--steps 3000] [--breakdown] [--out benchmarks/results/smax_bench.json]
 
 For each (map, algo, number of vmapped seeds) the compiled ``sequence.train_until`` program
-(collect 8 episodes → add → one update of a 32-episode batch, GRU hidden 64) is compiled
+(collect 8 episodes → add → one update of a 128-episode batch, GRU hidden 64: the SMAC
+preset's, which replays 16 transitions per env step as JaxMARL's QMIX does) is compiled
 (timed apart), warmed up past learning start, then timed over ``--steps`` further env steps
 per seed. Only real (filled) env steps are counted (collection stops stepping after the
 10-step chunk in which the last episode ended). Seeds are vmapped with a named axis
@@ -28,6 +29,11 @@ from pathlib import Path
 import numpy as np
 
 JAXMARL_QMIX_3S5Z = {"1": 780.0, "2": 306.0}
+# transitions replayed per env step: JaxMARL's QMIX takes 8 epochs of 32-rollout minibatches
+# over every 16 envs x 128 steps it collects (16 per env step); this loop replays a batch of
+# B episodes per n_envs episodes collected (B / n_envs, taking the sampled episodes as long
+# as the collected ones: 16 at the SMAC preset's 128 / 8)
+JAXMARL_QMIX_REPLAY_RATIO = 16.0
 
 
 def _args(argv=None) -> argparse.Namespace:
@@ -37,7 +43,7 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
     p.add_argument("--steps", type=int, default=3000, help="timed env steps per seed")
     p.add_argument("--envs", type=int, default=8)
-    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--batch", type=int, default=128, help="episodes per update (the preset's)")
     p.add_argument("--row-buckets", type=int, default=4, help="as train.row_buckets")
     p.add_argument("--breakdown", action="store_true")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/smax_bench.json"))
@@ -134,15 +140,22 @@ def main(argv=None) -> dict:
     from experiments.train import load_backend
 
     load_backend("smax:3m")  # and jax's persistent compilation cache
-    results = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
+    settings = {
+        "envs": args.envs,
+        "batch": args.batch,
+        "timed_steps": args.steps,
+        "row_buckets": args.row_buckets,
+    }
+    results = json.loads(args.out.read_text()) if args.out.exists() else {}
+    if results.get("settings") != settings:  # figures of other settings are not kept beside
+        results = {"runs": {}}
     results.update(
-        reference={"jaxmarl_qmix_3s5z_hidden64_per_seed": JAXMARL_QMIX_3S5Z},
-        settings={
-            "envs": args.envs,
-            "batch": args.batch,
-            "timed_steps": args.steps,
-            "row_buckets": args.row_buckets,
+        reference={
+            "jaxmarl_qmix_3s5z_hidden64_per_seed": JAXMARL_QMIX_3S5Z,
+            "jaxmarl_qmix_replay_ratio": JAXMARL_QMIX_REPLAY_RATIO,
         },
+        settings=settings,
+        replay_ratio=args.batch / args.envs,
         machine=f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start",
     )
     for m in args.maps:

@@ -1,7 +1,7 @@
 """The SMAC-style benchmark on JaxMARL SMAX: win-rate curves (Fig. 2) and a Table II.
 
-    python -m experiments.smac_curves --maps 3m 3s5z --algos qrainbow qatten qmix vdn \\
-        --seeds 5 --steps 200000
+    python -m experiments.smac_curves                  # the CPU profile: 3m, 5 seeds, 100k steps
+    python -m experiments.smac_curves --maps 3m 3s5z 3s_vs_5z 5m_vs_6m --steps 2000000
     python -m experiments.smac_curves --quick          # the tiny profile the tests run
 
 For every map this runs ``python -m experiments.compare --scenario smax:<map>`` (each
@@ -40,12 +40,14 @@ from experiments import run_dir as rdir
 
 EXIT_BAD_OPTIONS = 2
 ALGOS = ("qrainbow", "qatten", "qmix", "vdn")
-MAPS = ("3m", "3s5z", "3s_vs_5z", "5m_vs_6m")
+# the CPU profile that the committed results come from (`make smac-curves`); the paper's maps
+# with its budget are the full protocol: --maps 3m 3s5z 3s_vs_5z 5m_vs_6m --steps 2000000
+MAPS = ("3m",)
 # the count options: name -> (default, help); chunk None = the training CLI's default
 DEFAULTS = {
     "seeds": (5, "seeds per run"),
     "seed": (0, "first seed value"),
-    "steps": (200_000, "env steps per seed"),
+    "steps": (100_000, "env steps per seed"),
     "eval_every": (2, "test every N chunks"),
     "eval_episodes": (32, "greedy test episodes per seed"),
     "chunk": (None, "iterations per compiled chunk"),
